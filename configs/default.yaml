@@ -1,0 +1,78 @@
+# gimbal_vbac hardware configuration (ODROID-C2 + USB camera + Arduino Micro).
+# Every key, its unit, default and range: docs/config.md. Keys left out take the default.
+# Relative paths are resolved against this file's directory.
+
+calibration:
+  file: ../calib/camera_640x480.yaml
+
+camera:
+  source: v4l2
+  device: /dev/gimbal-camera       # udev symlink from systemd/99-gimbal-vbac.rules
+  width: 640
+  height: 480
+  fps: 45
+  pixel_format: GREY
+  exposure_us: null                # null: driver auto exposure
+
+processing:
+  width: 320                       # half the capture size: one pyrDown, K scaled to match
+  height: 240
+
+detector:
+  method: shi-tomasi
+  max_corners: 100
+  quality_level: 0.01
+  min_distance_px: 8
+  block_size: 7
+  region: 0.6
+  subpix: true
+  grid: [4, 4]
+  min_acquire: 8
+
+tracker:
+  window_px: 21
+  pyramid_levels: 3
+  fb_threshold_px: 1.0
+  ransac_threshold_px: 2.0
+  min_features: 6
+  redetect_below: 40
+
+control:
+  law: proportional
+  interaction: mean
+  gain: {lambda0: 6.0, lambda_inf: 3.0, slope: 40.0}
+  depth_m: 2.0
+  damping: 0.01
+  feedforward: {enabled: false, filter_hz: 3.0, latency_compensation: true}
+
+kinematics:
+  wrist_offset_m: 0.03
+  camera_mount: {rpy_deg: [0, 0, 0], translation_m: [0, 0, 0]}
+  joint_lower_deg: [-90, 15, -90]
+  joint_upper_deg: [90, 165, 90]
+  home_deg: [0, 90, 0]
+
+servos:
+  - {name: yaw,   min_pulse_us: 600, max_pulse_us: 2400, center_pulse_us: 1500, us_per_deg: 10, direction: 1, zero_offset_deg: 0,  max_speed_deg_s: 600}
+  - {name: pitch, min_pulse_us: 600, max_pulse_us: 2400, center_pulse_us: 1500, us_per_deg: 10, direction: 1, zero_offset_deg: 90, max_speed_deg_s: 600}
+  - {name: roll,  min_pulse_us: 600, max_pulse_us: 2400, center_pulse_us: 1500, us_per_deg: 10, direction: 1, zero_offset_deg: 0,  max_speed_deg_s: 600}
+
+serial:
+  port: /dev/gimbal-arduino        # udev symlink; socket://host:port and pty paths work too
+  baud: 115200                     # ignored by USB CDC; never 1200 (bootloader reset)
+  handshake_timeout_s: 2.0
+  heartbeat_interval_s: 0.1
+  status_interval_s: 0.5
+  host_timeout_ms: 250
+  failsafe_action: hold
+
+telemetry:
+  socket_path: /run/gimbal-vbac/control.sock
+  socket_mode: "0660"
+  group: null
+  max_rate_hz: 30
+  max_clients: 4
+  tcp_port: 0
+
+logging:
+  level: INFO

@@ -1,0 +1,65 @@
+"""Command line: ``gimbal-vbac SUBCOMMAND``. Only subcommands that work are registered.
+
+Exit codes: 0 success, 1 runtime failure, 2 bad input (config, CLI flags, files).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import yaml
+
+from . import __version__
+from .config import DEFAULT_CONFIG, ConfigError, config_to_dict, load_config, render_reference
+
+EXIT_OK, EXIT_FAILURE, EXIT_USAGE = 0, 1, 2
+
+
+def _cmd_config_check(args: argparse.Namespace) -> int:
+    try:
+        cfg = load_config(args.file)
+    except ConfigError as exc:
+        for line in exc.errors:
+            print(line, file=sys.stderr)
+        return EXIT_USAGE
+    print(f"# {args.file}: valid; effective configuration:")
+    print(yaml.safe_dump(config_to_dict(cfg), sort_keys=False, default_flow_style=None), end="")
+    return EXIT_OK
+
+
+def _cmd_config_reference(args: argparse.Namespace) -> int:
+    print(render_reference())
+    return EXIT_OK
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="gimbal-vbac",
+        description="Vision-based attitude control for a 3-servo camera gimbal.")
+    parser.add_argument("--version", action="version", version=f"gimbal-vbac {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    p_cfg = sub.add_parser("config", help="validate or document configuration files")
+    cfg_sub = p_cfg.add_subparsers(dest="config_command", metavar="ACTION", required=True)
+    p_check = cfg_sub.add_parser("check", help="validate a config file and print the effective config")
+    p_check.add_argument("file", nargs="?", default=str(DEFAULT_CONFIG),
+                         help=f"config file (default: {DEFAULT_CONFIG})")
+    p_check.set_defaults(func=_cmd_config_check)
+    p_ref = cfg_sub.add_parser("reference", help="print the config reference (docs/config.md)")
+    p_ref.set_defaults(func=_cmd_config_reference)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

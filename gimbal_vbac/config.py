@@ -1,0 +1,708 @@
+"""Typed configuration: one schema, one loader, one place for every tunable.
+
+Every option is a field of a frozen dataclass below, declared with :func:`opt`, which records
+its unit, its allowed range or choices and a one-line description. The loader walks the
+dataclasses, so validation, the effective-config dump and the reference in docs/config.md
+all come from the same declarations and cannot drift apart (a test regenerates the reference
+and compares it with the committed file).
+
+Errors are collected, not raised at the first one: a user fixing a config file wants to see
+every mistake at once. Each error is one line naming the file, the dotted key path and what
+was expected, e.g. ``configs/x.yaml: control.gain.lambda0: expected a number > 0, got 'fast'``.
+
+Relative paths in the file (calibration file, sim scene, ...) are resolved against the
+directory of the config file, so a config works from whatever directory the process starts.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+import os
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Optional
+
+import yaml
+
+__all__ = [
+    "Config",
+    "ConfigError",
+    "load_config",
+    "parse_config",
+    "config_to_dict",
+    "render_reference",
+    "replace_in",
+    "DEFAULT_CONFIG",
+    "SIM_CONFIG",
+]
+
+_REPO_ROOT = Path(__file__).resolve().parent.parent
+DEFAULT_CONFIG = _REPO_ROOT / "configs" / "default.yaml"
+SIM_CONFIG = _REPO_ROOT / "configs" / "sim.yaml"
+
+
+class ConfigError(Exception):
+    """One or more configuration errors; ``errors`` holds one line each."""
+
+    def __init__(self, errors: list[str]):
+        self.errors = list(errors)
+        super().__init__("\n".join(self.errors))
+
+
+def opt(
+    default: Any = dataclasses.MISSING,
+    doc: str = "",
+    *,
+    unit: str = "",
+    gt: float | None = None,
+    ge: float | None = None,
+    lt: float | None = None,
+    le: float | None = None,
+    choices: tuple | None = None,
+    path: bool = False,
+    must_exist: bool = False,
+    length: int | None = None,
+) -> Any:
+    """Declare a config option with its unit, range and description.
+
+    ``path``: a filesystem path, resolved against the config file's directory;
+    ``must_exist``: the path must exist at load time; ``length``: fixed length of a tuple.
+    Tuple/list defaults are stored as tuples (the dataclasses are frozen and hashable).
+    """
+    meta = dict(doc=doc, unit=unit, gt=gt, ge=ge, lt=lt, le=le, choices=choices,
+                path=path, must_exist=must_exist, length=length)
+    if default is dataclasses.MISSING:
+        return field(metadata=meta)
+    if isinstance(default, (list, tuple)):
+        value = tuple(default)
+        return field(default_factory=lambda: value, metadata=meta)
+    if dataclasses.is_dataclass(default) and isinstance(default, type):
+        return field(default_factory=default, metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+# --------------------------------------------------------------------------------------------
+# Schema
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """Frame source: the V4L2 camera on the board, a replayed recording, or the simulator."""
+
+    source: str = opt("v4l2", "Frame source.", choices=("v4l2", "replay", "sim"))
+    device: str = opt("/dev/gimbal-camera", "V4L2 device path, or its index as a string ('0').")
+    width: int = opt(640, "Capture width.", unit="px", ge=16, le=8192)
+    height: int = opt(480, "Capture height.", unit="px", ge=16, le=8192)
+    fps: float = opt(45.0, "Capture frame rate asked of the driver (and of the simulated camera).",
+                     unit="Hz", gt=0, le=1000)
+    pixel_format: str = opt("GREY", "V4L2 FOURCC.", choices=("GREY", "Y800", "YUYV", "MJPG"))
+    exposure_us: Optional[float] = opt(None, "Manual exposure time; null keeps the driver's auto "
+                                             "exposure.", unit="us", gt=0, le=1e6)
+    replay_path: Optional[str] = opt(None, "Video file or image folder for source 'replay'.",
+                                     path=True)
+    reopen_backoff_min_s: float = opt(0.5, "First wait before reopening a vanished device.",
+                                      unit="s", gt=0, le=60)
+    reopen_backoff_max_s: float = opt(5.0, "Longest wait between reopen attempts.",
+                                      unit="s", gt=0, le=600)
+
+
+@dataclass(frozen=True)
+class CalibrationConfig:
+    """Camera intrinsics; the file is OpenCV FileStorage YAML or ROS camera_info YAML."""
+
+    file: str = opt(doc="Calibration file (OpenCV FileStorage or ROS camera_info YAML).",
+                    path=True, must_exist=True)
+
+
+@dataclass(frozen=True)
+class ProcessingConfig:
+    """Size the frames are tracked at; K is scaled from the calibration size to this."""
+
+    width: int = opt(320, "Processing width (an exact half of the capture width uses pyrDown).",
+                     unit="px", ge=16, le=8192)
+    height: int = opt(240, "Processing height.", unit="px", ge=16, le=8192)
+
+
+@dataclass(frozen=True)
+class DetectorConfig:
+    """Corner detector (Shi-Tomasi or Harris) run in a centre region of the processed frame."""
+
+    method: str = opt("shi-tomasi", "Corner score.", choices=("shi-tomasi", "harris"))
+    harris_k: float = opt(0.04, "Harris free parameter k (method 'harris' only).", gt=0, lt=1)
+    max_corners: int = opt(100, "Most corners kept per detection.", ge=1, le=5000)
+    quality_level: float = opt(0.01, "Minimum corner score as a fraction of the best one.",
+                               gt=0, le=1)
+    min_distance_px: float = opt(8.0, "Minimum distance between corners.", unit="px", ge=0, le=1000)
+    block_size: int = opt(7, "Neighbourhood for the corner score.", unit="px", ge=2, le=63)
+    region: float = opt(0.6, "Centre detection region as a fraction of the processed width and "
+                             "height.", ge=0.05, le=1.0)
+    region_px: Optional[int] = opt(None, "Centre region side in pixels; overrides 'region' when set.",
+                                   unit="px", ge=8, le=8192)
+    mask_file: Optional[str] = opt(None, "Greyscale mask image (non-zero = allowed); overrides "
+                                         "the centre region.", path=True, must_exist=True)
+    subpix: bool = opt(True, "Refine corners to sub-pixel accuracy (cv2.cornerSubPix).")
+    subpix_window_px: int = opt(5, "Half-size of the sub-pixel search window.", unit="px",
+                                ge=1, le=31)
+    grid: tuple[int, int] = opt((4, 4), "Buckets (columns, rows) over the region for an even "
+                                        "spread of corners.", ge=1, le=64, length=2)
+    min_acquire: int = opt(8, "Corners needed in the region to lock (ACQUIRE -> HOLD).",
+                           ge=3, le=5000)
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """Pyramidal Lucas-Kanade with forward-backward check and a RANSAC homography."""
+
+    window_px: int = opt(21, "LK window side.", unit="px", ge=5, le=101)
+    pyramid_levels: int = opt(3, "LK pyramid levels above the base image.", ge=0, le=8)
+    max_iterations: int = opt(20, "LK iterations per level.", ge=1, le=1000)
+    epsilon: float = opt(0.03, "LK convergence threshold.", unit="px", gt=0, le=10)
+    fb_threshold_px: float = opt(1.0, "Forward-backward error above which a track is dropped.",
+                                 unit="px", gt=0, le=100)
+    ransac_threshold_px: float = opt(2.0, "Homography reprojection error above which a track is "
+                                          "an outlier.", unit="px", gt=0, le=100)
+    min_features: int = opt(6, "Below this many inliers the controller goes to RECOVER.",
+                            ge=4, le=5000)
+    redetect_below: int = opt(40, "Replenish features when fewer than this are tracked.",
+                              ge=4, le=5000)
+
+
+@dataclass(frozen=True)
+class GainConfig:
+    """Adaptive gain as ViSP's vpAdaptiveGain; constant when lambda0 == lambda_inf."""
+
+    lambda0: float = opt(6.0, "Gain at zero error.", unit="1/s", gt=0, le=1000)
+    lambda_inf: float = opt(3.0, "Gain for very large error.", unit="1/s", gt=0, le=1000)
+    slope: float = opt(40.0, "Slope of the gain at zero error, per unit of ||e||inf "
+                             "(normalized image coordinates).", unit="1/s", ge=0, le=1e6)
+
+
+@dataclass(frozen=True)
+class FeedForwardConfig:
+    """Disturbance feed-forward: compensate the image motion not caused by our joints."""
+
+    enabled: bool = opt(False, "Add the estimated disturbance rate to the command.")
+    filter_hz: float = opt(3.0, "Cut-off of the first-order low-pass on the disturbance "
+                                "estimate.", unit="Hz", gt=0, le=1000)
+    latency_compensation: bool = opt(True, "Predict the error at the time the command takes "
+                                           "effect, from the measured pipeline latency.")
+
+
+@dataclass(frozen=True)
+class ControlConfig:
+    """Image-based visual servoing in joint space: q_dot = -lambda (L cVe eJe)^+ e."""
+
+    law: str = opt("proportional", "Control law: the thesis's proportional IBVS, or ours with "
+                                   "disturbance feed-forward.", choices=("proportional", "feedforward"))
+    interaction: str = opt("mean", "Where the interaction matrix is evaluated.",
+                           choices=("current", "desired", "mean"))
+    gain: GainConfig = opt(GainConfig, "Adaptive gain.")
+    depth_m: float = opt(2.0, "Depth estimate Z of the scene points.", unit="m", gt=0, le=1e6)
+    damping: float = opt(0.01, "Damping of the singularity-robust pseudo-inverse.", ge=0, le=10)
+    feedforward: FeedForwardConfig = opt(FeedForwardConfig, "Disturbance feed-forward.")
+
+
+@dataclass(frozen=True)
+class CameraMountConfig:
+    """Fixed pose of the camera frame c in the end-effector frame e (cMe)."""
+
+    rpy_deg: tuple[float, float, float] = opt((0.0, 0.0, 0.0), "Rotation c<-e as intrinsic z-y-x "
+                                              "(yaw, pitch, roll).", unit="deg", ge=-360, le=360,
+                                              length=3)
+    translation_m: tuple[float, float, float] = opt((0.0, 0.0, 0.0), "Origin of e in c.", unit="m",
+                                                    ge=-1, le=1, length=3)
+
+
+@dataclass(frozen=True)
+class KinematicsConfig:
+    """Yaw-pitch-roll wrist (z-x'-z''), DH parameters of DESIGN.md section 1."""
+
+    wrist_offset_m: float = opt(0.03, "L: wrist centre to end-effector frame.", unit="m",
+                                ge=0, le=1)
+    camera_mount: CameraMountConfig = opt(CameraMountConfig, "Camera pose on the end effector (cMe).")
+    joint_lower_deg: tuple[float, float, float] = opt((-90.0, 15.0, -90.0), "Lower joint limits "
+                                                      "(q1, q2, q3).", unit="deg", ge=-180, le=180,
+                                                      length=3)
+    joint_upper_deg: tuple[float, float, float] = opt((90.0, 165.0, 90.0), "Upper joint limits.",
+                                                      unit="deg", ge=-180, le=180, length=3)
+    home_deg: tuple[float, float, float] = opt((0.0, 90.0, 0.0), "Home pose; q2 = 90 deg is the "
+                                               "camera horizontal, far from the q2 = 0 singularity.",
+                                               unit="deg", ge=-180, le=180, length=3)
+
+
+@dataclass(frozen=True)
+class ServoConfig:
+    """One hobby servo: pulse = center + direction * (q - zero_offset) * us_per_deg."""
+
+    name: str = opt("servo", "Label for logs and the UI.")
+    min_pulse_us: float = opt(600.0, "Shortest pulse the servo accepts.", unit="us", ge=400, le=2600)
+    max_pulse_us: float = opt(2400.0, "Longest pulse the servo accepts.", unit="us", ge=400, le=2600)
+    center_pulse_us: float = opt(1500.0, "Pulse at the zero-offset angle.", unit="us", ge=400, le=2600)
+    us_per_deg: float = opt(10.0, "Pulse change per degree of joint rotation.", unit="us/deg",
+                            gt=0, le=100)
+    direction: int = opt(1, "+1 or -1: sign of pulse change for a positive joint rotation.",
+                         choices=(1, -1))
+    zero_offset_deg: float = opt(0.0, "Joint angle at the centre pulse.", unit="deg", ge=-180, le=180)
+    max_speed_deg_s: float = opt(600.0, "Speed limit (0.1 s/60 deg servos reach 600 deg/s).",
+                                 unit="deg/s", gt=0, le=5000)
+
+
+def _default_servos() -> tuple[ServoConfig, ServoConfig, ServoConfig]:
+    return (ServoConfig(name="yaw"), ServoConfig(name="pitch", zero_offset_deg=90.0),
+            ServoConfig(name="roll"))
+
+
+@dataclass(frozen=True)
+class SerialConfig:
+    """Link to the Arduino Micro firmware (USB CDC), or a socket:// / pty peer."""
+
+    port: str = opt("/dev/gimbal-arduino", "Serial device, pty path or socket://host:port URL.")
+    baud: int = opt(115200, "Baud rate (ignored by USB CDC; 1200 is refused: it resets the 32U4 "
+                            "into its bootloader).", unit="baud", ge=300, le=4000000)
+    handshake_timeout_s: float = opt(2.0, "Time to wait for HELLO_REPLY.", unit="s", gt=0, le=60)
+    heartbeat_interval_s: float = opt(0.1, "PING period when no setpoints are streamed.", unit="s",
+                                      gt=0, le=10)
+    status_interval_s: float = opt(0.5, "GET_STATUS poll period.", unit="s", gt=0, le=60)
+    host_timeout_ms: int = opt(250, "Host silence after which the firmware enters failsafe.",
+                               unit="ms", ge=20, le=60000)
+    failsafe_action: str = opt("hold", "What the firmware does in failsafe.",
+                               choices=("hold", "home", "release"))
+    reconnect_backoff_min_s: float = opt(0.5, "First wait before reopening a vanished port.",
+                                         unit="s", gt=0, le=60)
+    reconnect_backoff_max_s: float = opt(5.0, "Longest wait between reopen attempts.", unit="s",
+                                         gt=0, le=600)
+
+
+@dataclass(frozen=True)
+class TelemetryConfig:
+    """Local control socket and telemetry stream for the UI."""
+
+    socket_path: str = opt("/run/gimbal-vbac/control.sock", "Unix socket path.")
+    socket_mode: str = opt("0660", "Socket file mode (octal string).")
+    group: Optional[str] = opt(None, "Group owning the socket; null keeps the process group.")
+    max_rate_hz: float = opt(30.0, "Highest telemetry rate a client may subscribe to.", unit="Hz",
+                             gt=0, le=1000)
+    max_clients: int = opt(4, "Most simultaneous clients.", ge=1, le=64)
+    tcp_port: int = opt(0, "Loopback TCP port for remote tools; 0 = no TCP listener.", ge=0,
+                        le=65535)
+    tcp_token: Optional[str] = opt(None, "Token a TCP client must present (required with tcp_port).")
+
+
+@dataclass(frozen=True)
+class LoggingConfig:
+    level: str = opt("INFO", "Log level.", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Closed-loop simulator: scene, base motion, camera and servo models."""
+
+    scene: Optional[str] = opt(None, "Scene image (PNG/JPEG, any size); null = built-in texture.",
+                               path=True, must_exist=True)
+    scene_distance_m: float = opt(2.0, "Distance of the textured plane from the wrist centre.",
+                                  unit="m", gt=0, le=1000)
+    profile: str = opt("handheld", "Base motion: still, steps, sine, handheld, or a CSV file "
+                                   "(t_s,yaw_deg,pitch_deg,roll_deg).")
+    seed: int = opt(1, "Seed of the handheld profile and of the sensor noise.", ge=0, le=2**32 - 1)
+    duration_s: float = opt(10.0, "Simulated time.", unit="s", gt=0, le=86400)
+    latency_frames: float = opt(1.0, "Exposure and transfer latency of the camera.",
+                                unit="frames", ge=0, le=10)
+    noise_sigma: float = opt(2.0, "Sensor noise standard deviation.", unit="grey levels",
+                             ge=0, le=100)
+    motion_blur: bool = opt(False, "Blur frames along the motion during the exposure.")
+    servo_lag_s: float = opt(0.02, "First-order lag of the simulated servos.", unit="s", ge=0, le=1)
+    servo_quantum_us: float = opt(0.5, "Pulse quantisation of the simulated servos.", unit="us",
+                                  ge=0, le=100)
+    realtime: bool = opt(False, "Pace the simulation with the wall clock (for demos and the UI).")
+
+
+@dataclass(frozen=True)
+class Config:
+    """The whole configuration; see docs/config.md for every key."""
+
+    calibration: CalibrationConfig = opt(doc="Camera calibration.")
+    camera: CameraConfig = opt(CameraConfig, "Frame source.")
+    processing: ProcessingConfig = opt(ProcessingConfig, "Processing size.")
+    detector: DetectorConfig = opt(DetectorConfig, "Corner detector.")
+    tracker: TrackerConfig = opt(TrackerConfig, "Feature tracker.")
+    control: ControlConfig = opt(ControlConfig, "Control law.")
+    kinematics: KinematicsConfig = opt(KinematicsConfig, "Wrist kinematics.")
+    servos: tuple[ServoConfig, ServoConfig, ServoConfig] = opt(
+        _default_servos(), "The three servos (yaw q1, pitch q2, roll q3), in joint order.", length=3)
+    serial: SerialConfig = opt(SerialConfig, "Serial link.")
+    telemetry: TelemetryConfig = opt(TelemetryConfig, "Control socket and telemetry.")
+    logging: LoggingConfig = opt(LoggingConfig, "Logging.")
+    sim: SimConfig = opt(SimConfig, "Simulator.")
+
+
+# --------------------------------------------------------------------------------------------
+# Loader
+# --------------------------------------------------------------------------------------------
+
+_INVALID = object()
+
+
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """SafeLoader that rejects duplicate keys (PyYAML silently keeps the last one)."""
+
+
+def _construct_unique_mapping(loader: yaml.SafeLoader, node: yaml.MappingNode, deep: bool = False):
+    seen: dict = {}
+    for key_node, _ in node.value:
+        key = loader.construct_object(key_node, deep=deep)
+        if key in seen:
+            raise yaml.constructor.ConstructorError(
+                None, None, f"duplicate key {key!r} (first at line {seen[key] + 1})",
+                key_node.start_mark)
+        seen[key] = key_node.start_mark.line
+    return loader.construct_mapping(node, deep=deep)
+
+
+_UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG,
+                                 _construct_unique_mapping)
+
+
+def _fmt_num(x: float) -> str:
+    return f"{x:g}" if isinstance(x, float) else str(x)
+
+
+def _expectation(kind: str, meta: dict) -> str:
+    """'a number > 0', 'an integer in [1, 64]', 'one of ...' from a field's metadata."""
+    if meta.get("choices"):
+        return "one of " + ", ".join(repr(c) if isinstance(c, str) else str(c)
+                                     for c in meta["choices"])
+    lo = hi = None
+    lo_s = hi_s = ""
+    if meta.get("ge") is not None:
+        lo, lo_s = meta["ge"], "["
+    if meta.get("gt") is not None:
+        lo, lo_s = meta["gt"], "("
+    if meta.get("le") is not None:
+        hi, hi_s = meta["le"], "]"
+    if meta.get("lt") is not None:
+        hi, hi_s = meta["lt"], ")"
+    if lo is not None and hi is not None:
+        return f"{kind} in {lo_s}{_fmt_num(lo)}, {_fmt_num(hi)}{hi_s}"
+    if lo is not None:
+        return f"{kind} {'>=' if lo_s == '[' else '>'} {_fmt_num(lo)}"
+    if hi is not None:
+        return f"{kind} {'<=' if hi_s == ']' else '<'} {_fmt_num(hi)}"
+    return kind
+
+
+def _in_range(x: float, meta: dict) -> bool:
+    return not ((meta.get("ge") is not None and x < meta["ge"])
+                or (meta.get("gt") is not None and x <= meta["gt"])
+                or (meta.get("le") is not None and x > meta["le"])
+                or (meta.get("lt") is not None and x >= meta["lt"]))
+
+
+def _got(value: Any) -> str:
+    if value is None:
+        return "null"
+    if isinstance(value, dict):
+        return "a mapping"
+    if isinstance(value, list):
+        return f"a list of {len(value)}"
+    return repr(value)
+
+
+def _unwrap_optional(tp: Any) -> tuple[Any, bool]:
+    if typing.get_origin(tp) in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if len(args) == 1 and len(typing.get_args(tp)) == 2:
+            return args[0], True
+    return tp, False
+
+
+class _Loader:
+    def __init__(self, source: str, base_dir: Path):
+        self.source = source
+        self.base_dir = base_dir
+        self.errors: list[str] = []
+
+    def error(self, path: str, msg: str) -> None:
+        self.errors.append(f"{self.source}: {path}: {msg}" if path else f"{self.source}: {msg}")
+
+    def dataclass_value(self, cls: type, data: Any, path: str) -> Any:
+        if not isinstance(data, dict):
+            self.error(path or "(top level)", f"expected a mapping of {cls.__name__} keys, "
+                                              f"got {_got(data)}")
+            return _INVALID
+        hints = typing.get_type_hints(cls)
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        for key in data:
+            if key not in fields:
+                where = f"{path}.{key}" if path else str(key)
+                close = difflib.get_close_matches(str(key), fields, n=1, cutoff=0.6)
+                hint = f"; did you mean '{close[0]}'?" if close else \
+                    f"; valid keys: {', '.join(fields)}"
+                self.error(where, f"unknown key{hint}")
+        kwargs = {}
+        ok = True
+        for name, f in fields.items():
+            where = f"{path}.{name}" if path else name
+            if name in data:
+                value = self.value(hints[name], data[name], where, f.metadata, f)
+            elif f.default is not dataclasses.MISSING:
+                value = f.default
+            elif f.default_factory is not dataclasses.MISSING:
+                value = f.default_factory()
+            else:
+                self.error(where, "missing required key")
+                value = _INVALID
+            if value is _INVALID:
+                ok = False
+            else:
+                kwargs[name] = value
+        return cls(**kwargs) if ok else _INVALID
+
+    def value(self, tp: Any, raw: Any, path: str, meta: dict, f: dataclasses.Field | None = None):
+        tp, optional = _unwrap_optional(tp)
+        if raw is None:
+            if optional:
+                return None
+            self.error(path, f"expected {self._describe(tp, meta)}, got null")
+            return _INVALID
+        if dataclasses.is_dataclass(tp):
+            # A partially given section overrides only the keys it names.
+            return self.dataclass_value(tp, raw, path)
+        if typing.get_origin(tp) is tuple:
+            return self.tuple_value(tp, raw, path, meta, f)
+        if tp is bool:
+            if isinstance(raw, bool):
+                return raw
+            self.error(path, f"expected true or false, got {_got(raw)}")
+            return _INVALID
+        if tp is int:
+            if isinstance(raw, bool) or not isinstance(raw, int):
+                self.error(path, f"expected {_expectation('an integer', meta)}, got {_got(raw)}")
+                return _INVALID
+            return self.check_scalar(raw, path, meta, "an integer")
+        if tp is float:
+            if isinstance(raw, bool) or not isinstance(raw, (int, float)):
+                self.error(path, f"expected {_expectation('a number', meta)}, got {_got(raw)}")
+                return _INVALID
+            if not math.isfinite(raw):
+                self.error(path, f"expected {_expectation('a finite number', meta)}, got {raw!r}")
+                return _INVALID
+            return self.check_scalar(float(raw), path, meta, "a number")
+        if tp is str:
+            if not isinstance(raw, str):
+                self.error(path, f"expected {_expectation('a string', meta)}, got {_got(raw)}")
+                return _INVALID
+            if meta.get("choices") and raw not in meta["choices"]:
+                close = difflib.get_close_matches(raw, meta["choices"], n=1, cutoff=0.5)
+                hint = f"; did you mean '{close[0]}'?" if close else ""
+                self.error(path, f"expected {_expectation('', meta)}, got {raw!r}{hint}")
+                return _INVALID
+            if meta.get("path"):
+                return self.path_value(raw, path, meta)
+            return raw
+        raise TypeError(f"config schema: unsupported type {tp!r} at {path}")  # programming error
+
+    def check_scalar(self, x, path: str, meta: dict, kind: str):
+        if meta.get("choices") and x not in meta["choices"]:
+            self.error(path, f"expected {_expectation(kind, meta)}, got {_got(x)}")
+            return _INVALID
+        if not _in_range(x, meta):
+            self.error(path, f"expected {_expectation(kind, meta)}, got {_got(x)}")
+            return _INVALID
+        return x
+
+    def path_value(self, raw: str, path: str, meta: dict) -> str:
+        p = Path(os.path.expanduser(raw))
+        if not p.is_absolute():
+            p = Path(os.path.normpath(self.base_dir / p))
+        if meta.get("must_exist") and not p.exists():
+            self.error(path, f"file not found: {raw!r} (looked for {p})")
+            return _INVALID
+        return str(p)
+
+    def tuple_value(self, tp, raw, path, meta, f):
+        args = typing.get_args(tp)
+        n = meta.get("length") or len(args)
+        if not isinstance(raw, list) or len(raw) != n:
+            self.error(path, f"expected a list of {n} {self._describe(args[0], meta, plural=True)}, "
+                             f"got {_got(raw)}")
+            return _INVALID
+        elem_meta = dict(meta, length=None)
+        # Convert every element (not stopping at the first bad one) so all errors are listed.
+        out = [self.value(args[min(i, len(args) - 1)], item, f"{path}[{i}]", elem_meta)
+               for i, item in enumerate(raw)]
+        return _INVALID if any(v is _INVALID for v in out) else tuple(out)
+
+    @staticmethod
+    def _describe(tp, meta, plural: bool = False) -> str:
+        tp, _ = _unwrap_optional(tp)
+        if dataclasses.is_dataclass(tp):
+            return f"{tp.__name__} mappings" if plural else f"a {tp.__name__} mapping"
+        names = {int: ("an integer", "integers"), float: ("a number", "numbers"),
+                 bool: ("true or false", "booleans"), str: ("a string", "strings")}
+        single, many = names.get(tp, (str(tp), str(tp)))
+        if plural:
+            e = _expectation("", meta).strip()
+            return f"{many}{' ' + e if e else ''}"
+        return _expectation(single, meta)
+
+
+def _cross_checks(cfg: Config) -> list[tuple[str, str]]:
+    """Constraints between fields, as (key path, message) pairs."""
+    out: list[tuple[str, str]] = []
+    k = cfg.kinematics
+    for i in range(3):
+        lo, hi, home = k.joint_lower_deg[i], k.joint_upper_deg[i], k.home_deg[i]
+        if not lo < hi:
+            out.append((f"kinematics.joint_upper_deg[{i}]",
+                        f"expected a value > joint_lower_deg[{i}] = {lo:g}, got {hi:g}"))
+        elif not lo <= home <= hi:
+            out.append((f"kinematics.home_deg[{i}]",
+                        f"expected a value within [{lo:g}, {hi:g}] (the joint limits), got {home:g}"))
+    if k.joint_lower_deg[1] < 0 < k.joint_upper_deg[1] or k.joint_lower_deg[1] < 180 < k.joint_upper_deg[1]:
+        out.append(("kinematics.joint_lower_deg[1]",
+                    "expected the pitch range to exclude q2 = 0 and 180 deg (the wrist singularity)"))
+    for i, s in enumerate(cfg.servos):
+        if not s.min_pulse_us < s.center_pulse_us < s.max_pulse_us:
+            out.append((f"servos[{i}].center_pulse_us",
+                        f"expected min_pulse_us < center_pulse_us < max_pulse_us, got "
+                        f"{s.min_pulse_us:g} / {s.center_pulse_us:g} / {s.max_pulse_us:g}"))
+    g = cfg.control.gain
+    if g.lambda_inf > g.lambda0:
+        out.append(("control.gain.lambda_inf",
+                    f"expected a value <= lambda0 = {g.lambda0:g}, got {g.lambda_inf:g}"))
+    if cfg.serial.baud == 1200:
+        out.append(("serial.baud", "expected any rate but 1200 (1200 baud resets the ATmega32U4 "
+                                   "into its bootloader), got 1200"))
+    if cfg.serial.reconnect_backoff_max_s < cfg.serial.reconnect_backoff_min_s:
+        out.append(("serial.reconnect_backoff_max_s", "expected a value >= reconnect_backoff_min_s"))
+    if cfg.camera.reopen_backoff_max_s < cfg.camera.reopen_backoff_min_s:
+        out.append(("camera.reopen_backoff_max_s", "expected a value >= reopen_backoff_min_s"))
+    if cfg.camera.source == "replay" and not cfg.camera.replay_path:
+        out.append(("camera.replay_path", "expected a video file or image folder for source "
+                                          "'replay', got null"))
+    if cfg.telemetry.tcp_port and not cfg.telemetry.tcp_token:
+        out.append(("telemetry.tcp_token", "expected a token when tcp_port is set, got null"))
+    try:
+        mode = int(cfg.telemetry.socket_mode, 8)
+        if not 0 <= mode <= 0o777:
+            raise ValueError
+    except ValueError:
+        out.append(("telemetry.socket_mode",
+                    f"expected an octal mode such as '0660', got {cfg.telemetry.socket_mode!r}"))
+    prof = cfg.sim.profile
+    if prof not in ("still", "steps", "sine", "handheld"):
+        if not prof.lower().endswith(".csv"):
+            out.append(("sim.profile", f"expected one of 'still', 'steps', 'sine', 'handheld' or "
+                                       f"a .csv file, got {prof!r}"))
+        elif not Path(prof).exists():
+            out.append(("sim.profile", f"file not found: {prof!r}"))
+    return out
+
+
+def parse_config(data: Any, source: str = "<config>", base_dir: Path | None = None) -> Config:
+    """Validate an already-parsed mapping into a :class:`Config`; raise ConfigError with all errors."""
+    loader = _Loader(source, base_dir or Path.cwd())
+    if isinstance(data, dict) and "sim" in data and isinstance(data["sim"], dict):
+        prof = data["sim"].get("profile")
+        if isinstance(prof, str) and prof.lower().endswith(".csv") and not os.path.isabs(prof):
+            data = dict(data, sim=dict(data["sim"], profile=str(loader.base_dir / prof)))
+    cfg = loader.dataclass_value(Config, data, "")
+    if cfg is _INVALID:
+        raise ConfigError(loader.errors)
+    for path, msg in _cross_checks(cfg):
+        loader.error(path, msg)
+    if loader.errors:
+        raise ConfigError(loader.errors)
+    return cfg
+
+
+def load_config(path: str | os.PathLike) -> Config:
+    """Load and validate a YAML config file. Raises ConfigError (one line per error)."""
+    source = str(path)
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError([f"{source}: file not found"]) from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError([f"{source}: cannot read: {exc}"]) from None
+    try:
+        data = yaml.load(text, Loader=_UniqueKeyLoader)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark else ""
+        problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
+        raise ConfigError([f"{source}: {where}YAML syntax error: {problem}"]) from None
+    if data is None:
+        raise ConfigError([f"{source}: empty file; expected a mapping with at least 'calibration'"])
+    return parse_config(data, source, Path(path).resolve().parent)
+
+
+def config_to_dict(obj: Any) -> Any:
+    """Plain YAML-able data of a config (tuples become lists)."""
+    if dataclasses.is_dataclass(obj):
+        return {f.name: config_to_dict(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, tuple):
+        return [config_to_dict(x) for x in obj]
+    return obj
+
+
+def replace_in(cfg: Any, dotted: str, value: Any) -> Any:
+    """Return a copy of a frozen config with one dotted key replaced (no validation)."""
+    head, _, rest = dotted.partition(".")
+    if not rest:
+        return dataclasses.replace(cfg, **{head: value})
+    return dataclasses.replace(cfg, **{head: replace_in(getattr(cfg, head), rest, value)})
+
+
+def render_reference() -> str:
+    """Markdown reference of every option, generated from the schema (docs/config.md)."""
+    lines = ["# Configuration reference", "",
+             "Generated from `gimbal_vbac/config.py` by `gimbal-vbac config reference`; a test "
+             "fails when this file and the schema differ.", "",
+             "Relative paths are resolved against the directory of the config file. Keys left "
+             "out take the default. Unknown keys are errors.", ""]
+
+    def walk(cls: type, prefix: str) -> None:
+        hints = typing.get_type_hints(cls)
+        rows: list[str] = []
+        nested = []
+        for f in dataclasses.fields(cls):
+            tp, optional = _unwrap_optional(hints[f.name])
+            key = f"{prefix}.{f.name}" if prefix else f.name
+            if dataclasses.is_dataclass(tp):
+                nested.append((tp, key))
+                continue
+            if typing.get_origin(tp) is tuple and dataclasses.is_dataclass(typing.get_args(tp)[0]):
+                nested.append((typing.get_args(tp)[0], f"{key}[i]"))
+                continue
+            m = f.metadata
+            if f.default is not dataclasses.MISSING:
+                default = f.default
+            elif f.default_factory is not dataclasses.MISSING:
+                default = f.default_factory()
+            else:
+                default = "(required)"
+            if typing.get_origin(tp) is tuple:
+                tname = f"list of {m.get('length')} {typing.get_args(tp)[0].__name__}"
+            else:
+                tname = tp.__name__ + (" or null" if optional else "")
+            allowed = _expectation("", m).strip() or "any"
+            dflt = "null" if default is None else (list(default) if isinstance(default, tuple) else default)
+            if isinstance(dflt, bool):
+                dflt = str(dflt).lower()
+            rows.append(f"| `{key}` | {tname} | `{dflt}` | {m.get('unit') or ''} | {allowed} | "
+                        f"{m.get('doc', '')} |")
+        if rows:
+            lines.extend([f"## `{prefix}`", "", (cls.__doc__ or "").strip().splitlines()[0], "",
+                          "| key | type | default | unit | allowed | description |",
+                          "|---|---|---|---|---|---|", *rows, ""])
+        for sub, key in nested:
+            walk(sub, key)
+
+    walk(Config, "")
+    return "\n".join(lines)
