@@ -1,0 +1,178 @@
+"""Telemetry snapshots and operator commands: the contract between the controller and its UIs.
+
+The control loop publishes an immutable :class:`Telemetry` snapshot per frame (cheap: small
+arrays, references only); consumers (control socket, in-process UI) read the latest snapshot
+at their own rate and never hold the loop up. Commands flow the other way as
+:class:`Command` values, validated before they reach the controller.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+
+class State(str, enum.Enum):
+    """Controller states (DESIGN / issue 5)."""
+
+    IDLE = "IDLE"          # not locked; servos hold
+    ACQUIRE = "ACQUIRE"    # waiting for enough corners in the centre region
+    HOLD = "HOLD"          # locked: servoing to keep the view
+    RECOVER = "RECOVER"    # too few features: hold the last setpoint, replenish, re-lock
+    HOME = "HOME"          # moving to the home pose
+    FAULT = "FAULT"        # camera or serial lost: not streaming, retrying
+
+
+@dataclass(frozen=True)
+class LinkStatus:
+    """Serial link as seen by the controller."""
+
+    connected: bool = False
+    port: str = ""
+    firmware_version: str = ""        # "major.minor.patch", "" until the handshake
+    enabled: bool = False             # servo pulses on
+    failsafe: bool = False            # firmware failsafe latched
+    frames_sent: int = 0
+    naks: int = 0
+    crc_errors: int = 0               # reported by the firmware (host -> firmware direction)
+    rtt_ms: float = math.nan          # last PING round trip
+    error: str = ""                   # last link error, one line
+
+
+@dataclass(frozen=True)
+class Telemetry:
+    """One snapshot of the controller, published once per processed frame.
+
+    Angles in degrees for display (the control law itself works in radians).
+    Pixel coordinates are in the processing image (``image_size``), origin top-left.
+    """
+
+    t_s: float = 0.0                                  # controller clock (monotonic or virtual)
+    frame_index: int = -1
+    state: State = State.IDLE
+    loop_hz: float = 0.0                              # processed frames per second (smoothed)
+    latency_ms: float = math.nan                      # capture -> serial write, this frame
+    latency_p95_ms: float = math.nan                  # over the last ~2 s
+    stage_ms: dict[str, float] = field(default_factory=dict)  # per-stage time, this frame
+    n_features: int = 0
+    error_px: float = math.nan                        # RMS feature error |s - s*| in pixels
+    error_deg: float = math.nan                       # pointing error estimate from the homography
+    q_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)           # commanded joint angles
+    q_dot_deg_s: tuple[float, float, float] = (0.0, 0.0, 0.0)     # commanded joint rates
+    joint_lower_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    joint_upper_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    at_limit: tuple[bool, bool, bool] = (False, False, False)
+    gains: tuple[float, float, float] = (0.0, 0.0, 0.0)           # lambda0, lambda_inf, slope
+    law: str = "proportional"
+    link: LinkStatus = field(default_factory=LinkStatus)
+    image_size: tuple[int, int] = (0, 0)              # (width, height) of the processing image
+    points_px: np.ndarray | None = None               # (N, 2) float32 tracked features
+    desired_px: np.ndarray | None = None              # (N, 2) float32 their desired positions
+    preview: np.ndarray | None = None                 # small uint8 grey image (e.g. 80x60), or None
+    message: str = ""                                 # last notable event, one line
+
+    def to_json(self, *, with_points: bool = True, with_preview: bool = False) -> dict[str, Any]:
+        """JSON-able dict (arrays as nested lists, rounded to keep socket lines short)."""
+        out: dict[str, Any] = {
+            "t_s": round(self.t_s, 4), "frame_index": self.frame_index, "state": self.state.value,
+            "loop_hz": _r(self.loop_hz, 2), "latency_ms": _r(self.latency_ms, 3),
+            "latency_p95_ms": _r(self.latency_p95_ms, 3),
+            "stage_ms": {k: _r(v, 3) for k, v in self.stage_ms.items()},
+            "n_features": self.n_features, "error_px": _r(self.error_px, 3),
+            "error_deg": _r(self.error_deg, 4),
+            "q_deg": [_r(x, 3) for x in self.q_deg], "q_dot_deg_s": [_r(x, 3) for x in self.q_dot_deg_s],
+            "joint_lower_deg": list(self.joint_lower_deg), "joint_upper_deg": list(self.joint_upper_deg),
+            "at_limit": list(self.at_limit), "gains": list(self.gains), "law": self.law,
+            "link": {k: (_r(v, 3) if isinstance(v, float) else v) for k, v in vars(self.link).items()},
+            "image_size": list(self.image_size), "message": self.message,
+        }
+        if with_points:
+            out["points_px"] = _pts(self.points_px)
+            out["desired_px"] = _pts(self.desired_px)
+        if with_preview and self.preview is not None:
+            out["preview"] = {"width": int(self.preview.shape[1]), "height": int(self.preview.shape[0]),
+                              "data": self.preview.astype(np.uint8).tobytes().hex()}
+        return out
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> "Telemetry":
+        """Inverse of :meth:`to_json` (for the out-of-process UI). Raises KeyError/ValueError."""
+        preview = None
+        if d.get("preview"):
+            p = d["preview"]
+            preview = np.frombuffer(bytes.fromhex(p["data"]), np.uint8).reshape(p["height"], p["width"])
+        nan = math.nan
+        return cls(
+            t_s=float(d["t_s"]), frame_index=int(d["frame_index"]), state=State(d["state"]),
+            loop_hz=float(d["loop_hz"] if d["loop_hz"] is not None else nan),
+            latency_ms=_f(d.get("latency_ms")), latency_p95_ms=_f(d.get("latency_p95_ms")),
+            stage_ms={k: _f(v) for k, v in d.get("stage_ms", {}).items()},
+            n_features=int(d["n_features"]), error_px=_f(d.get("error_px")),
+            error_deg=_f(d.get("error_deg")), q_deg=tuple(map(float, d["q_deg"])),
+            q_dot_deg_s=tuple(map(float, d["q_dot_deg_s"])),
+            joint_lower_deg=tuple(map(float, d["joint_lower_deg"])),
+            joint_upper_deg=tuple(map(float, d["joint_upper_deg"])),
+            at_limit=tuple(map(bool, d["at_limit"])), gains=tuple(map(float, d["gains"])),
+            law=str(d.get("law", "")),
+            link=LinkStatus(**{k: (_f(v) if k == "rtt_ms" else v) for k, v in d["link"].items()}),
+            image_size=tuple(d["image_size"]),
+            points_px=_arr(d.get("points_px")), desired_px=_arr(d.get("desired_px")),
+            preview=preview, message=str(d.get("message", "")),
+        )
+
+
+def _r(x: float, nd: int) -> float | None:
+    """Round for JSON; NaN/inf become null (JSON has no NaN)."""
+    return round(float(x), nd) if math.isfinite(x) else None
+
+
+def _f(x: Any) -> float:
+    return math.nan if x is None else float(x)
+
+
+def _pts(a: np.ndarray | None) -> list | None:
+    return None if a is None else np.round(np.asarray(a, float), 2).tolist()
+
+
+def _arr(v: Any) -> np.ndarray | None:
+    return None if v is None else np.asarray(v, np.float32).reshape(-1, 2)
+
+
+class CommandKind(str, enum.Enum):
+    HOLD = "hold"              # lock on the current view now
+    RELEASE = "release"        # stop servoing (servos hold their position)
+    REACQUIRE = "reacquire"    # drop the lock and detect afresh
+    HOME = "home"              # go to the home pose
+    ENABLE = "enable"          # servo pulses on
+    DISABLE = "disable"        # servo pulses off (limp)
+    SET_GAINS = "set_gains"    # args: lambda0, lambda_inf, slope (1/s)
+    SAVE_VIEW = "save_view"    # args: name
+    STOP = "stop"              # shut the controller down cleanly
+
+
+@dataclass(frozen=True)
+class Command:
+    kind: CommandKind
+    args: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class CommandResult:
+    ok: bool
+    message: str = ""
+
+
+class ControllerHandle(Protocol):
+    """What the socket server and the UI need of a controller (real or fake)."""
+
+    def snapshot(self) -> Telemetry:
+        """The latest telemetry; never blocks."""
+        ...
+
+    async def command(self, cmd: Command) -> CommandResult:
+        """Apply an operator command; validation errors come back as ok=False with a message."""
+        ...
