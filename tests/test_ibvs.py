@@ -1,0 +1,360 @@
+"""Value tests for gimbal_vbac.ibvs: interaction matrix, damped pseudo-inverse, adaptive
+gain, joint-space law, setpoint integration and the kinematic closed loop."""
+
+import math
+
+import numpy as np
+import pytest
+
+from gimbal_vbac.ibvs import (
+    AdaptiveGain,
+    damped_pinv,
+    feature_jacobian,
+    integrate_setpoint,
+    interaction_for,
+    interaction_matrix,
+    joint_rates,
+    simulate_kinematic_loop,
+)
+from gimbal_vbac.kinematics import (
+    Q_HOME_RAD,
+    ee_jacobian,
+    homogeneous,
+    rpy_deg_to_matrix,
+    so3_exp,
+    velocity_twist,
+)
+
+DEG = math.pi / 180.0
+
+
+def _grid_xy(spread_rad=0.3, n=3):
+    a = np.tan(np.linspace(-spread_rad, spread_rad, n))
+    xs, ys = np.meshgrid(a, a)
+    return np.stack((xs.ravel(), ys.ravel()), axis=1)
+
+
+# --------------------------------------------------------------------------- interaction
+
+
+def test_interaction_matrix_known_values_and_row_order():
+    xy = np.array([[0.0, 0.0], [0.1, -0.2]])
+    L = interaction_matrix(xy, [1.0, 2.0])
+    assert L.shape == (4, 6)
+    np.testing.assert_allclose(L[0], [-1, 0, 0, 0, -1, 0])
+    np.testing.assert_allclose(L[1], [0, -1, 0, 1, 0, 0])
+    np.testing.assert_allclose(L[2], [-0.5, 0, 0.05, -0.02, -1.01, -0.2])
+    np.testing.assert_allclose(L[3], [0, -0.5, -0.1, 1.04, 0.02, -0.1])
+    # Stacked (2N,) input and a scalar depth are accepted.
+    np.testing.assert_array_equal(interaction_matrix(xy.ravel(), 2.0), interaction_matrix(xy, [2.0, 2.0]))
+
+
+def test_interaction_matrix_matches_numerical_projection_derivative():
+    """s_dot = L v_c: move the camera with body twist (v, w) for +-h and differentiate the
+    projection of fixed points (central differences)."""
+    rng = np.random.default_rng(42)
+    n = 25
+    P = np.column_stack((rng.uniform(-0.6, 0.6, (n, 2)), np.ones(n))) * rng.uniform(0.3, 4.0, (n, 1))
+    h = 1e-6
+    for _ in range(20):
+        xi = rng.normal(size=6)
+
+        def s_at(tau):
+            R = so3_exp(xi[3:] * tau)  # camera frame c(tau) in c(0), translation v tau
+            Pc = (P - xi[:3] * tau) @ R  # R^T (P - v tau), row-wise
+            return Pc[:, :2] / Pc[:, 2:3]
+
+        s_dot_fd = ((s_at(h) - s_at(-h)) / (2 * h)).ravel()
+        L = interaction_matrix(P[:, :2] / P[:, 2:3], P[:, 2])
+        np.testing.assert_allclose(L @ xi, s_dot_fd, atol=1e-8)
+
+
+def test_interaction_matrix_out_buffer_and_validation():
+    xy = _grid_xy()
+    out = np.full((18, 6), np.nan)
+    assert interaction_matrix(xy, 1.5, out=out) is out
+    np.testing.assert_array_equal(out, interaction_matrix(xy, 1.5))
+    with pytest.raises(ValueError, match=r"out must be a float64 ndarray of shape \(18, 6\)"):
+        interaction_matrix(xy, 1.0, out=np.zeros((9, 6)))
+    with pytest.raises(ValueError, match=r"xy_norm must have shape \(N, 2\)"):
+        interaction_matrix(np.zeros((3, 3)), 1.0)
+    with pytest.raises(ValueError, match="xy_norm must be finite"):
+        interaction_matrix([[0.0, np.nan]], 1.0)
+    with pytest.raises(ValueError, match=r"depth_m must have shape \(9,\)"):
+        interaction_matrix(xy, np.ones(4))
+    with pytest.raises(ValueError, match="depth_m must be > 0"):
+        interaction_matrix(xy, 0.0)
+
+
+def test_interaction_for_choices():
+    s = _grid_xy() + 0.02
+    s_star = _grid_xy()
+    Lc = interaction_matrix(s, 0.8)
+    Ld = interaction_matrix(s_star, 0.8)
+    np.testing.assert_array_equal(interaction_for("current", s, s_star, 0.8), Lc)
+    np.testing.assert_array_equal(interaction_for("desired", s, s_star, 0.8), Ld)
+    np.testing.assert_allclose(interaction_for("mean", s.ravel(), s_star.ravel(), 0.8), 0.5 * (Lc + Ld),
+                               atol=1e-16)
+    np.testing.assert_array_equal(interaction_for("desired", s, s_star, 0.8, depth_star_m=2.0),
+                                  interaction_matrix(s_star, 2.0))
+    with pytest.raises(ValueError, match="choice must be one of"):
+        interaction_for("average", s, s_star, 1.0)
+    with pytest.raises(ValueError, match="s_star must have the shape of s"):
+        interaction_for("mean", s, s_star[:4], 1.0)
+
+
+# --------------------------------------------------------------------------- pinv
+
+
+def _svd_damped(J, mu):
+    U, sig, Vt = np.linalg.svd(J, full_matrices=False)
+    return Vt.T @ np.diag(sig / (sig**2 + mu**2)) @ U.T
+
+
+@pytest.mark.parametrize("shape", [(18, 3), (3, 18), (6, 6)])
+def test_damped_pinv_equals_svd_formula(shape):
+    rng = np.random.default_rng(sum(shape))
+    J = rng.normal(size=shape)
+    # 1e-9 takes the SVD path (damping too small to bound the normal equations).
+    for mu in (1e-9, 1e-3, 0.1, 2.0):
+        np.testing.assert_allclose(damped_pinv(J, mu), _svd_damped(J, mu), atol=1e-12)
+    np.testing.assert_allclose(damped_pinv(J, 0.0), np.linalg.pinv(J), atol=1e-14)
+
+
+def test_damped_pinv_bounded_and_finite_as_sigma_goes_to_zero():
+    rng = np.random.default_rng(9)
+    U, _ = np.linalg.qr(rng.normal(size=(18, 3)))
+    V, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    mu = 0.05
+    for smallest in (1e-3, 1e-9, 1e-15, 0.0):
+        J = U @ np.diag([3.0, 1.0, smallest]) @ V.T
+        P = damped_pinv(J, mu)
+        assert np.all(np.isfinite(P))
+        assert np.linalg.norm(P, 2) <= 1.0 / (2.0 * mu) + 1e-12
+        # The near-singular direction gets sigma/(sigma^2 + mu^2) -> 0, not 1/sigma.
+        assert np.linalg.norm(P @ U[:, 2]) == pytest.approx(smallest / (smallest**2 + mu**2), abs=1e-9)
+
+
+def test_damped_pinv_validation():
+    with pytest.raises(ValueError, match="damping must be >= 0"):
+        damped_pinv(np.eye(3), -0.1)
+    with pytest.raises(ValueError, match="damping must be finite"):
+        damped_pinv(np.eye(3), float("nan"))
+    with pytest.raises(ValueError, match=r"J must have shape \(N, N\)"):
+        damped_pinv(np.ones(3), 0.1)
+
+
+# --------------------------------------------------------------------------- gain
+
+
+def test_adaptive_gain_matches_visp_formula_for_defaults():
+    g = AdaptiveGain()
+    lam0, lam_inf, slope = 1.666, 0.1666, 1.666  # ViSP DEFAULT_LAMBDA_ZERO/INFINITY/SLOPE
+    assert (g.lambda0, g.lambda_inf, g.slope) == (lam0, lam_inf, slope)
+    for x in (0.0, 0.1, 1.0, 10.0):
+        expected = (lam0 - lam_inf) * math.exp(-slope * x / (lam0 - lam_inf)) + lam_inf
+        assert g(x) == pytest.approx(expected, rel=1e-15)
+    # Written-out numbers: 1.4994 * exp(-1.111111... x) + 0.1666.
+    assert g(1.0) == pytest.approx(1.4994 * math.exp(-1.666 / 1.4994) + 0.1666, rel=1e-15)
+    assert g(1.0) == pytest.approx(0.66019, abs=1e-5)
+    assert g(0.0) == lam0
+    assert g(1e3) == pytest.approx(lam_inf, abs=1e-15)
+    h = 1e-8
+    assert (g(h) - g(0.0)) / h == pytest.approx(-slope, abs=1e-6)
+    # The vector form uses the infinity norm of e.
+    assert g.for_error([0.1, -0.5, 0.2]) == g(0.5)
+
+
+def test_adaptive_gain_constant_and_validation():
+    g = AdaptiveGain(0.5, 0.5, 3.0)  # lambda0 == lambda_inf: constant, no division by zero
+    assert g.is_constant and g(0.0) == g(7.0) == 0.5
+    assert AdaptiveGain.constant(0.7)(123.0) == 0.7
+    with pytest.raises(ValueError, match="lambda_inf must be > 0"):
+        AdaptiveGain(1.0, 0.0, 1.0)
+    with pytest.raises(ValueError, match="lambda0 must be >= lambda_inf"):
+        AdaptiveGain(0.1, 1.0, 1.0)
+    zero_slope = AdaptiveGain(1.0, 0.1, 0.0)  # constant lambda0, as ViSP
+    assert zero_slope.is_constant and zero_slope(5.0) == 1.0
+    assert not AdaptiveGain().is_constant
+    with pytest.raises(ValueError, match="slope must be >= 0"):
+        AdaptiveGain(1.0, 0.1, -1.0)
+    with pytest.raises(ValueError, match="lambda0 must be finite"):
+        AdaptiveGain(float("inf"), 0.1, 1.0)
+    with pytest.raises(ValueError, match="x must be >= 0"):
+        AdaptiveGain()(-1.0)
+
+
+# --------------------------------------------------------------------------- law
+
+
+def _scene(q, L=0.03, cMe=None, depth=1.0):
+    cMe = np.eye(4) if cMe is None else cMe
+    Lh = interaction_matrix(_grid_xy(), depth)
+    return Lh, velocity_twist(cMe), ee_jacobian(q, L)
+
+
+def test_joint_rates_sign_and_value():
+    """For a small joint offset dq the error is e ~ J dq, and the law must command
+    q_dot = -lambda dq (towards the goal, at rate lambda)."""
+    q = np.array([0.2, 1.4, -0.3])
+    Lh, cVe, eJe = _scene(q)
+    J = feature_jacobian(Lh, cVe, eJe)
+    dq = np.array([1e-3, -2e-3, 0.5e-3])
+    res = joint_rates(J @ dq, Lh, cVe, eJe, 0.7, 0.0)
+    np.testing.assert_allclose(res.q_dot_rad_s, -0.7 * dq, atol=1e-15)
+    np.testing.assert_allclose(res.feature_jacobian, Lh @ cVe @ eJe, atol=1e-15)
+    np.testing.assert_allclose(res.feature_jacobian_pinv, np.linalg.pinv(J), atol=1e-12)
+    assert res.gain == 0.7
+    ad = AdaptiveGain()
+    assert joint_rates(J @ dq, Lh, cVe, eJe, ad, 0.0).gain == ad.for_error(J @ dq)
+
+
+def test_joint_rates_validation():
+    q = np.array([0.2, 1.4, -0.3])
+    Lh, cVe, eJe = _scene(q)
+    e = np.zeros(18)
+    with pytest.raises(ValueError, match=r"L_hat must have shape \(16, 6\)"):
+        joint_rates(e[:16], Lh, cVe, eJe, 1.0, 0.01)
+    with pytest.raises(ValueError, match="e must be finite"):
+        joint_rates(np.full(18, np.nan), Lh, cVe, eJe, 1.0, 0.01)
+    with pytest.raises(ValueError, match=r"eJe must have shape \(6, 3\)"):
+        joint_rates(e, Lh, cVe, eJe.T, 1.0, 0.01)
+    with pytest.raises(ValueError, match=r"gain must be > 0"):
+        joint_rates(e, Lh, cVe, eJe, 0.0, 0.01)
+
+
+@pytest.mark.parametrize("q2", [1e-9, 0.0])
+def test_joint_rates_bounded_at_gimbal_lock(q2):
+    """At q2 -> 0 axes 1 and 3 align and J's smallest singular value ~ q2. With damping mu
+    the command obeys |q_dot| <= lambda |e| / (2 mu); undamped it explodes (q2 = 1e-9)."""
+    q = np.array([0.3, q2, -0.2])
+    Lh, cVe, eJe = _scene(q, L=0.04)
+    e = np.random.default_rng(3).normal(scale=0.02, size=18)
+    lam, mu = 1.0, 0.05
+    q_dot = joint_rates(e, Lh, cVe, eJe, lam, mu).q_dot_rad_s
+    assert np.all(np.isfinite(q_dot))
+    assert np.linalg.norm(q_dot) <= lam * np.linalg.norm(e) / (2 * mu)
+    if q2 != 0.0:
+        undamped = joint_rates(e, Lh, cVe, eJe, lam, 0.0).q_dot_rad_s
+        assert np.linalg.norm(undamped) > 1e4 * np.linalg.norm(q_dot)
+
+
+# --------------------------------------------------------------------------- setpoints
+
+
+def test_integrate_setpoint_scales_speed_preserving_direction():
+    q = np.array([0.0, 1.5, 0.0])
+    qd = np.array([10.0, -1.0, 0.0])
+    lo, hi = np.full(3, -1.5), np.full(3, 3.0)
+    q_new, at = integrate_setpoint(q, qd, 0.01, lo, hi, 2.0)
+    np.testing.assert_allclose(q_new, q + 0.01 * np.array([2.0, -0.2, 0.0]), atol=1e-15)
+    assert not at.any()
+    # Per-joint limits: joint 2 is the binding one (0.1 / 1.0 < 2 / 10).
+    q_new, _ = integrate_setpoint(q, qd, 0.01, lo, hi, [2.0, 0.1, 1.0])
+    np.testing.assert_allclose(q_new, q + 0.01 * 0.1 * np.array([10.0, -1.0, 0.0]), atol=1e-15)
+    # Below the speed limit nothing changes; inputs are not modified.
+    q_new, _ = integrate_setpoint(q, [0.1, 0.2, -0.3], 0.02, lo, hi, 2.0)
+    np.testing.assert_allclose(q_new, q + 0.02 * np.array([0.1, 0.2, -0.3]), atol=1e-15)
+    np.testing.assert_array_equal(q, [0.0, 1.5, 0.0])
+
+
+def test_integrate_setpoint_clamps_to_limits_and_flags():
+    lo, hi = np.array([-1.0, 0.2, -1.5]), np.array([1.0, 2.9, 1.5])
+    q = np.array([0.99, 0.21, 0.0])
+    q_new, at = integrate_setpoint(q, [1.0, -1.0, 0.5], 0.05, lo, hi, 5.0)
+    np.testing.assert_allclose(q_new, [1.0, 0.2, 0.025], atol=1e-15)
+    np.testing.assert_array_equal(at, [True, True, False])
+    # Moving back off the limit clears the flag.
+    q_new, at = integrate_setpoint(q_new, [-1.0, 1.0, 0.0], 0.05, lo, hi, 5.0)
+    np.testing.assert_array_equal(at, [False, False, False])
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(dt_s=0.0), "dt_s must be > 0"),
+    (dict(max_speed_rad_s=[1.0, 0.0, 1.0]), "max_speed_rad_s must be > 0"),
+    (dict(lower_rad=[0.0, 0.0, 2.0]), "lower_rad must be < upper_rad"),
+    (dict(q_dot_rad_s=[0.0, np.inf, 0.0]), "q_dot_rad_s must be finite"),
+    (dict(q_cmd_rad=[0.0, 0.0]), r"q_cmd_rad must have shape \(3,\)"),
+])
+def test_integrate_setpoint_validation(kwargs, match):
+    args = dict(q_cmd_rad=[0.0, 1.0, 0.0], q_dot_rad_s=[0.0, 0.0, 0.0], dt_s=0.02,
+                lower_rad=[-1.0, 0.1, -1.0], upper_rad=[1.0, 3.0, 1.0], max_speed_rad_s=5.0)
+    args.update(kwargs)
+    with pytest.raises(ValueError, match=match):
+        integrate_setpoint(**args)
+
+
+# --------------------------------------------------------------------------- closed loop
+
+
+@pytest.mark.parametrize("offset_deg", [(20, 0, 0), (0, 20, 0), (0, 0, 20), (20, 20, 20), (-20, 15, -20)])
+def test_kinematic_loop_converges(offset_deg):
+    res = simulate_kinematic_loop(np.deg2rad(offset_deg), n_steps=500, dt_s=1 / 45, gain=1.0,
+                                  damping=0.01, wrist_offset_m=0.03)
+    assert res.rotation_error_deg[0] >= 19.9
+    assert res.rotation_error_deg[-1] < 0.01
+    assert res.feature_error[-1] < 1e-3 * res.feature_error[0]
+    np.testing.assert_allclose(res.q_rad[-1], Q_HOME_RAD, atol=0.01 * DEG)
+
+
+@pytest.mark.parametrize("interaction", ["desired", "mean"])
+def test_kinematic_loop_converges_with_other_interaction_choices(interaction):
+    res = simulate_kinematic_loop(np.deg2rad([20, 20, 20]), n_steps=500, interaction=interaction,
+                                  gain=AdaptiveGain())
+    assert res.rotation_error_deg[-1] < 0.01
+
+
+def _log_slope(t, y):
+    return -np.polyfit(t, np.log(y), 1)[0]
+
+
+def test_kinematic_loop_convergence_rate_is_lambda():
+    """Near the goal e is in the range of J, so e_dot = -lambda J J^+ e = -lambda e: the
+    log-slope of |e| (and of the rotation error) is lambda. Euler steps give exactly
+    -ln(1 - lambda dt) / dt, 0.04 % above lambda for dt = 1 ms."""
+    lam, dt = 0.8, 1e-3
+    res = simulate_kinematic_loop(np.deg2rad([20, -20, 20]), n_steps=4000, dt_s=dt, gain=lam,
+                                  damping=0.0)
+    tail = res.t_s >= 2.0
+    rate_e = _log_slope(res.t_s[tail], res.feature_error[tail])
+    rate_rot = _log_slope(res.t_s[tail], res.rotation_error_deg[tail])
+    assert rate_e == pytest.approx(lam, rel=0.05)
+    assert rate_rot == pytest.approx(lam, rel=0.05)
+    assert rate_e == pytest.approx(-math.log(1 - lam * dt) / dt, rel=1e-3)
+    # At the real frame rate the per-frame error ratio is 1 - lambda dt.
+    dt = 1 / 45
+    res = simulate_kinematic_loop(np.deg2rad([5, 5, 5]), n_steps=300, dt_s=dt, gain=lam, damping=0.0)
+    ratio = res.feature_error[-1] / res.feature_error[-2]
+    assert ratio == pytest.approx(1 - lam * dt, abs=1e-4)
+
+
+def test_depth_estimate_irrelevant_without_translation():
+    """With L = 0 and a camera mounted at the wrist centre (cMe a pure rotation) the camera
+    only rotates about its optical centre: cVe eJe has zero translational rows, so J only
+    involves the depth-free rotational columns of L, and the whole closed-loop trajectory
+    is the same for any depth estimate (and any true depth)."""
+    cMe = homogeneous(rpy_deg_to_matrix(3.0, -2.0, 90.0), [0.0, 0.0, 0.0])
+    q = np.array([0.1, 1.2, -0.4])
+    V = velocity_twist(cMe) @ ee_jacobian(q, 0.0)
+    np.testing.assert_array_equal(V[:3], 0.0)
+    runs = [simulate_kinematic_loop(np.deg2rad([20, -15, 20]), n_steps=200, wrist_offset_m=0.0,
+                                    cMe=cMe, depth_estimate_m=z)
+            for z in (0.5, 1.0, 5.0)]
+    for r in runs[1:]:
+        np.testing.assert_allclose(r.q_rad, runs[0].q_rad, atol=1e-12)
+        np.testing.assert_allclose(r.q_dot_rad_s, runs[0].q_dot_rad_s, atol=1e-12)
+
+
+def test_depth_estimate_couples_with_wrist_offset_but_goal_is_unchanged():
+    """With L != 0 turning the wrist translates the camera by ~L per rad, and the image
+    motion of that translation scales with L/Z: q_dot depends on the depth estimate (by
+    O(L/Z)). The equilibrium e = 0 does not, so every estimate still converges."""
+    L = 0.05
+    q_dots = []
+    for z in (0.5, 1.0, 5.0):
+        r = simulate_kinematic_loop(np.deg2rad([20, -15, 20]), n_steps=600, wrist_offset_m=L,
+                                    depth_estimate_m=z)
+        assert r.rotation_error_deg[-1] < 0.01
+        q_dots.append(r.q_dot_rad_s[0])
+    rel = np.linalg.norm(q_dots[0] - q_dots[2]) / np.linalg.norm(q_dots[1])
+    assert 1e-3 < rel < 0.5
