@@ -34,6 +34,12 @@ def _cmd_config_reference(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from .demo import run_demo
+
+    return run_demo(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="gimbal-vbac",
@@ -49,6 +55,11 @@ def build_parser() -> argparse.ArgumentParser:
     p_check.set_defaults(func=_cmd_config_check)
     p_ref = cfg_sub.add_parser("reference", help="print the config reference (docs/config.md)")
     p_ref.set_defaults(func=_cmd_config_reference)
+    from .demo import add_demo_arguments
+
+    p_demo = sub.add_parser("demo", help="kinematic closed loop of the IBVS law (perfect actuation)")
+    add_demo_arguments(p_demo)
+    p_demo.set_defaults(func=_cmd_demo)
     return parser
 
 

@@ -196,3 +196,12 @@ def test_cli_bad_flag_exit_2():
     r = run_cli("config", "check", "--bogus")
     assert r.returncode == 2
     assert "unrecognized arguments: --bogus" in r.stderr
+
+
+def test_cli_demo_converges_and_rejects_bad_offset():
+    r = run_cli("demo", "--config", "configs/sim.yaml", "--offset-deg", "20,-10,15", "--steps", "200")
+    assert r.returncode == 0, r.stderr
+    final = float(r.stdout.strip().splitlines()[-1].split()[2])
+    assert final < 0.01
+    r = run_cli("demo", "--offset-deg", "1,2")
+    assert r.returncode == 2 and "expected YAW,PITCH,ROLL" in r.stderr
