@@ -291,6 +291,14 @@ class TelemetryConfig:
     tcp_port: int = opt(0, "Loopback TCP port for remote tools; 0 = no TCP listener.", ge=0,
                         le=65535)
     tcp_token: Optional[str] = opt(None, "Token a TCP client must present (required with tcp_port).")
+    max_line_bytes: int = opt(65536, "Longest request line a client may send; longer lines get an "
+                                     "error reply and are discarded.", unit="bytes", ge=1024,
+                              le=16777216)
+    client_buffer_bytes: int = opt(262144, "Unsent output after which a client that does not read "
+                                           "is dropped (the controller never waits for a client).",
+                                   unit="bytes", ge=4096, le=67108864)
+    ui_refresh_hz: float = opt(10.0, "Redraw rate of the touchscreen UI, from telemetry snapshots.",
+                               unit="Hz", gt=0, le=10)
 
 
 @dataclass(frozen=True)
