@@ -43,11 +43,12 @@ control:
   gain: {lambda0: 6.0, lambda_inf: 3.0, slope: 40.0}
   depth_m: 2.0
   damping: 0.01
-  feedforward: {enabled: false, filter_hz: 3.0, latency_compensation: true}
+  feedforward: {filter_hz: 3.0, latency_compensation: true, camera_latency_s: 0.022, actuation_delay_s: 0.010, servo_lag_s: 0.02, correction_gain: 60.0}
+  pid: {kp: 6.0, ki: 4.0, kd: 0.05}
 
 kinematics:
   wrist_offset_m: 0.03
-  camera_mount: {rpy_deg: [0, 0, 0], translation_m: [0, 0, 0]}
+  camera_mount: {rpy_deg: [90, 0, 0], translation_m: [0, 0, 0]}   # image upright at home
   joint_lower_deg: [-90, 15, -90]
   joint_upper_deg: [90, 165, 90]
   home_deg: [0, 90, 0]

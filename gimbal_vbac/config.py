@@ -105,6 +105,10 @@ class CameraConfig:
                                              "exposure.", unit="us", gt=0, le=1e6)
     replay_path: Optional[str] = opt(None, "Video file or image folder for source 'replay'.",
                                      path=True)
+    replay_realtime: bool = opt(False, "Replay paced at the video's rate (camera.fps for image "
+                                       "folders), dropping frames the loop misses, like a camera; "
+                                       "false hands out every frame as fast as it is read, "
+                                       "stamped index / fps.")
     reopen_backoff_min_s: float = opt(0.5, "First wait before reopening a vanished device.",
                                       unit="s", gt=0, le=60)
     reopen_backoff_max_s: float = opt(5.0, "Longest wait between reopen attempts.",
@@ -170,6 +174,13 @@ class TrackerConfig:
                             ge=4, le=5000)
     redetect_below: int = opt(40, "Replenish features when fewer than this are tracked.",
                               ge=4, le=5000)
+    refine_patch_px: int = opt(9, "Side of the birth patch each feature is refined against every "
+                                  "frame (drift-free sub-pixel positions); 0 turns refinement off.",
+                               unit="px", ge=0, le=31)
+    refine_iterations: int = opt(2, "Gauss-Newton steps of the patch refinement per frame.",
+                                 ge=1, le=20)
+    min_ncc: float = opt(0.7, "Normalized cross-correlation with the birth patch below which a "
+                              "feature is dropped (refinement on).", ge=-1, le=1)
 
 
 @dataclass(frozen=True)
@@ -186,34 +197,57 @@ class GainConfig:
 class FeedForwardConfig:
     """Disturbance feed-forward: compensate the image motion not caused by our joints."""
 
-    enabled: bool = opt(False, "Add the estimated disturbance rate to the command.")
     filter_hz: float = opt(3.0, "Cut-off of the first-order low-pass on the disturbance "
                                 "estimate.", unit="Hz", gt=0, le=1000)
     latency_compensation: bool = opt(True, "Predict the error at the time the command takes "
                                            "effect, from the measured pipeline latency.")
+    camera_latency_s: float = opt(0.022, "Exposure to capture-timestamp delay of the camera "
+                                         "(about one frame for USB UVC cameras).", unit="s",
+                                  ge=0, le=1)
+    actuation_delay_s: float = opt(0.010, "Serial write to the firmware using the setpoint "
+                                          "(half the 20 ms servo period on average).", unit="s",
+                                   ge=0, le=1)
+    servo_lag_s: float = opt(0.02, "First-order lag of the servos, led by the feed-forward.",
+                             unit="s", ge=0, le=1)
+    correction_gain: float = opt(60.0, "Rate at which the gap between the setpoint and the "
+                                       "predicted disturbance-cancelling pose is closed "
+                                       "(the P law's lambda is not used by this law).",
+                                 unit="1/s", gt=0, le=10000)
+
+
+@dataclass(frozen=True)
+class PidConfig:
+    """Pan/tilt PID on the feature centroid (law 'pid', the hobby-tracker baseline; no roll)."""
+
+    kp: float = opt(6.0, "Proportional gain on the centroid error.", unit="1/s", ge=0, le=1000)
+    ki: float = opt(4.0, "Integral gain.", unit="1/s^2", ge=0, le=1000)
+    kd: float = opt(0.05, "Derivative gain.", ge=0, le=100)
 
 
 @dataclass(frozen=True)
 class ControlConfig:
     """Image-based visual servoing in joint space: q_dot = -lambda (L cVe eJe)^+ e."""
 
-    law: str = opt("proportional", "Control law: the thesis's proportional IBVS, or ours with "
-                                   "disturbance feed-forward.", choices=("proportional", "feedforward"))
+    law: str = opt("proportional", "Control law: the thesis's proportional IBVS, ours with "
+                                   "disturbance feed-forward, or a pan/tilt PID baseline.",
+                   choices=("proportional", "feedforward", "pid"))
     interaction: str = opt("mean", "Where the interaction matrix is evaluated.",
                            choices=("current", "desired", "mean"))
     gain: GainConfig = opt(GainConfig, "Adaptive gain.")
     depth_m: float = opt(2.0, "Depth estimate Z of the scene points.", unit="m", gt=0, le=1e6)
     damping: float = opt(0.01, "Damping of the singularity-robust pseudo-inverse.", ge=0, le=10)
     feedforward: FeedForwardConfig = opt(FeedForwardConfig, "Disturbance feed-forward.")
+    pid: PidConfig = opt(PidConfig, "Pan/tilt PID baseline.")
 
 
 @dataclass(frozen=True)
 class CameraMountConfig:
     """Fixed pose of the camera frame c in the end-effector frame e (cMe)."""
 
-    rpy_deg: tuple[float, float, float] = opt((0.0, 0.0, 0.0), "Rotation c<-e as intrinsic z-y-x "
-                                              "(yaw, pitch, roll).", unit="deg", ge=-360, le=360,
-                                              length=3)
+    rpy_deg: tuple[float, float, float] = opt((90.0, 0.0, 0.0), "Rotation c<-e as intrinsic z-y-x "
+                                              "(yaw, pitch, roll); (90, 0, 0) makes the image upright "
+                                              "at home (image x right, y down).", unit="deg",
+                                              ge=-360, le=360, length=3)
     translation_m: tuple[float, float, float] = opt((0.0, 0.0, 0.0), "Origin of e in c.", unit="m",
                                                     ge=-1, le=1, length=3)
 

@@ -183,7 +183,7 @@ def test_cli_config_check_ok():
 
 
 def test_cli_config_check_errors_exit_2(tmp_path):
-    p = write(tmp_path, "calibration: {file: nope.yaml}\ncontrol: {law: pid, damping: -1}\n")
+    p = write(tmp_path, "calibration: {file: nope.yaml}\ncontrol: {law: bangbang, damping: -1}\n")
     r = run_cli("config", "check", str(p))
     assert r.returncode == 2
     lines = r.stderr.strip().splitlines()

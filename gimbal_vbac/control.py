@@ -1,0 +1,338 @@
+"""Control core: from matched features (s, s*) to the next joint setpoint (pure, no I/O).
+
+Three laws share one interface (``ControlCore.step``):
+
+``proportional``  the thesis's law, q_dot = -lambda (L cVe eJe)^+ (s - s*), integrated into
+                  the position setpoint at frame time. A base turning at rate w leaves a
+                  steady error of about w / lambda, plus what the latency adds.
+``feedforward``   ours (DESIGN section 3): the same feedback, plus the image-error rate not
+                  caused by our own joints, e_t = e_dot - J q_dot_servo, estimated each frame,
+                  filtered, and compensated (q_dot_ff = -J^+ e_t); the error is predicted to
+                  the time the command takes effect (camera latency + measured pipeline
+                  latency + actuation delay), and the servo lag is led.
+``pid``           a pan/tilt PID on the feature centroid, like hobby trackers (no roll): the
+                  benchmark baseline of issue 8.
+
+Conventions: joint angles q in rad (q1 yaw, q2 pitch, q3 roll), rates in rad/s; features in
+normalized image coordinates (x = X/Z, y = Y/Z, camera frame), e = s - s* (current minus
+desired), stacked (x0, y0, x1, y1, ...). Times in seconds on the controller clock.
+
+Where are the servos? Hobby servos report nothing back, so the joint angles used by the
+Jacobian and by the feed-forward come from a host-side model of the actuation
+(:class:`ServoModel`): the firmware samples the setpoint once per 20 ms period, and the
+servo follows with a first-order lag.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from .config import Config
+from .ibvs import AdaptiveGain, damped_pinv, feature_jacobian, integrate_setpoint, interaction_for
+from .kinematics import ee_jacobian, homogeneous, rpy_deg_to_matrix, velocity_twist
+
+LAWS = ("proportional", "feedforward", "pid")
+
+
+@dataclass(frozen=True)
+class ControlOutput:
+    """Result of one control step."""
+
+    q_cmd_rad: np.ndarray          # (3,) setpoint to send now
+    q_dot_rad_s: np.ndarray        # (3,) commanded rate (feedback + feed-forward)
+    q_rate_rad_s: np.ndarray       # (3,) rate for the firmware to extrapolate the setpoint (0: hold)
+    at_limit: np.ndarray           # (3,) bool: setpoint clamped at a joint limit
+    gain: float                    # lambda used this step (1/s)
+    error_norm: float              # ||e||_2, normalized coordinates
+    horizon_s: float               # prediction horizon used (0 for the proportional law)
+
+
+class ServoModel:
+    """Host-side estimate of the true joint angles from the setpoints sent (no feedback exists).
+
+    A setpoint (q, rate) written at t_w acts from t_w + ``delay_s`` (transport plus half a
+    20 ms servo period); the firmware extrapolates it as q + rate * min(t - t_act, cap)
+    (PROTOCOL.md, SET_TARGETS), and the joint follows that target with a first-order lag
+    ``lag_s``. The propagation is exact for these piecewise-linear targets. A short history
+    lets the control law ask where the joints were when a frame was exposed.
+    """
+
+    def __init__(self, q0_rad: np.ndarray, t0_s: float, delay_s: float, lag_s: float,
+                 extrapolation_cap_s: float = 0.060, history_s: float = 1.0):
+        self.delay_s = float(delay_s)
+        self.lag_s = float(lag_s)
+        self.cap_s = float(extrapolation_cap_s)
+        self._history_s = history_s
+        self.reset(q0_rad, t0_s)
+
+    def reset(self, q_rad: np.ndarray, t_s: float) -> None:
+        q = np.array(q_rad, dtype=float)
+        # commands: (t_act, q, rate); the first one is the state we start from
+        self._cmds: deque[tuple[float, np.ndarray, np.ndarray]] = deque([(float(t_s), q.copy(), np.zeros(3))])
+        self._t = float(t_s)
+        self._q = q.copy()
+        self._samples: deque[tuple[float, np.ndarray]] = deque([(self._t, q.copy())])
+
+    def command(self, t_write_s: float, q_target_rad: np.ndarray, rate_rad_s: np.ndarray | None = None) -> None:
+        """A setpoint (and optional extrapolation rate) was written to the link at ``t_write_s``."""
+        rate = np.zeros(3) if rate_rad_s is None else np.array(rate_rad_s, dtype=float)
+        self._cmds.append((t_write_s + self.delay_s, np.array(q_target_rad, dtype=float), rate))
+
+    def _propagate(self, q: np.ndarray, t: float, t_end: float) -> np.ndarray:
+        cmds = self._cmds
+        i = 0
+        while i + 1 < len(cmds) and cmds[i + 1][0] <= t:
+            i += 1
+        tau = self.lag_s
+        while t < t_end:
+            t_act, q_c, rate = cmds[i]
+            t_next_cmd = cmds[i + 1][0] if i + 1 < len(cmds) else math.inf
+            ramp_end = t_act + self.cap_s
+            ramping = t < ramp_end and bool(rate.any())
+            seg_end = min(t_end, t_next_cmd, ramp_end) if ramping else min(t_end, t_next_cmd)
+            h = seg_end - t
+            r0 = q_c + rate * min(t - t_act, self.cap_s)      # target at the segment start
+            b = rate if ramping else 0.0                       # its slope in the segment
+            if tau > 0:
+                # exact response of a first-order lag to r(t) = r0 + b (t - t_seg)
+                q = r0 + b * (h - tau) + (q - r0 + b * tau) * math.exp(-h / tau)
+            else:
+                q = r0 + b * h
+            t = seg_end
+            if t >= t_next_cmd:
+                i += 1
+        return q
+
+    def advance(self, t_s: float) -> np.ndarray:
+        """Propagate the estimate to ``t_s`` and record it in the history."""
+        if t_s > self._t:
+            self._q = self._propagate(self._q, self._t, t_s)
+            self._t = float(t_s)
+        self._samples.append((self._t, self._q.copy()))
+        horizon = self._t - self._history_s
+        while len(self._samples) > 2 and self._samples[1][0] <= horizon:
+            self._samples.popleft()
+        while len(self._cmds) > 1 and self._cmds[1][0] <= horizon:
+            self._cmds.popleft()
+        return self._q.copy()
+
+    def at(self, t_s: float) -> np.ndarray:
+        """Estimated joint angles at time ``t_s`` (past: from the recorded history)."""
+        if t_s >= self._t:
+            return self._propagate(self._q.copy(), self._t, t_s)
+        for t_k, q_k in reversed(self._samples):
+            if t_k <= t_s:
+                return self._propagate(q_k.copy(), t_k, t_s)
+        return self._samples[0][1].copy()
+
+    def predict(self, t_from_s: float, horizon_s: float) -> np.ndarray:
+        """Joint angles at t_from + horizon with the setpoints sent so far (state unchanged)."""
+        return self.at(t_from_s + horizon_s)
+
+
+class ControlCore:
+    """One instance per controller. Call :meth:`reset` at lock, :meth:`step` per frame."""
+
+    def __init__(self, cfg: Config):
+        self.cfg = cfg
+        c, k = cfg.control, cfg.kinematics
+        if c.law not in LAWS:
+            raise ValueError(f"control.law: expected one of {', '.join(LAWS)}, got {c.law!r}")
+        self.law = c.law
+        self.set_gains(c.gain.lambda0, c.gain.lambda_inf, c.gain.slope)
+        self.damping = c.damping
+        self.interaction = c.interaction
+        self.depth_m = c.depth_m
+        self.L_m = k.wrist_offset_m
+        mount = k.camera_mount
+        cMe = homogeneous(rpy_deg_to_matrix(*mount.rpy_deg), np.asarray(mount.translation_m, float))
+        self.cVe = velocity_twist(cMe)
+        self.lower_rad = np.radians(k.joint_lower_deg)
+        self.upper_rad = np.radians(k.joint_upper_deg)
+        self.home_rad = np.radians(k.home_deg)
+        self.max_speed_rad_s = np.radians([s.max_speed_deg_s for s in cfg.servos])
+        ff = c.feedforward
+        self.ff_enabled = self.law == "feedforward"
+        self.ff_filter_hz = ff.filter_hz
+        self.latency_compensation = ff.latency_compensation
+        self.camera_latency_s = ff.camera_latency_s
+        self.actuation_delay_s = ff.actuation_delay_s
+        self.correction_gain = ff.correction_gain
+        self.pid = c.pid
+        self.servo = ServoModel(self.home_rad, 0.0, delay_s=ff.actuation_delay_s,
+                                lag_s=ff.servo_lag_s)
+        self._eJe = np.zeros((6, 3))
+        self.reset(self.home_rad, 0.0)
+
+    # ---------------------------------------------------------------- state
+
+    def set_gains(self, lambda0: float, lambda_inf: float, slope: float) -> None:
+        self.gain = AdaptiveGain(lambda0, lambda_inf, slope)
+        self.gains = (float(lambda0), float(lambda_inf), float(slope))
+
+    def reset(self, q_cmd_rad: np.ndarray, t_s: float) -> None:
+        """Start servoing from setpoint ``q_cmd_rad`` (at lock, after a fault, after homing)."""
+        self.q_cmd = np.array(q_cmd_rad, dtype=float)   # setpoint last produced (rad)
+        self.q_rate = np.zeros(3)                          # extrapolation rate sent with it (rad/s)
+        self.servo.reset(self.q_cmd, t_s)
+        self._t_prev_exposure: float | None = None
+        self._qstar_prev: np.ndarray | None = None
+        self._ff_rate = np.zeros(3)     # filtered disturbance-cancelling joint rate q_dot*, rad/s
+        self._ff_accel = np.zeros(3)    # its derivative, rad/s^2
+        self._qstar_filt = self.q_cmd.copy()
+        self._qstar_hist: deque[tuple[float, np.ndarray]] = deque()
+        self._pid_int = np.zeros(2)
+        self._pid_prev: np.ndarray | None = None
+
+    def commanded(self, t_write_s: float) -> None:
+        """The current setpoint was written to the link at ``t_write_s`` (feeds the servo model)."""
+        self.servo.command(t_write_s, self.q_cmd, self.q_rate)
+
+    # ---------------------------------------------------------------- the laws
+
+    def step(self, s: np.ndarray, s_star: np.ndarray, t_capture_s: float, t_now_s: float,
+             dt_s: float) -> ControlOutput:
+        """One control step.
+
+        s, s_star: (N, 2) normalized coordinates of matched features (N >= 3).
+        t_capture_s: capture stamp of the frame; the exposure happened ``camera_latency_s``
+        earlier. t_now_s: now (when the setpoint will be written). dt_s: frame period used to
+        integrate the rate (time since the previous processed frame).
+        """
+        s = np.asarray(s, float)
+        s_star = np.asarray(s_star, float)
+        if s.shape != s_star.shape or s.ndim != 2 or s.shape[1] != 2 or s.shape[0] < 3:
+            raise ValueError(f"s and s_star must both be (N>=3, 2), got {s.shape} and {s_star.shape}")
+        if not (dt_s > 0 and math.isfinite(dt_s)):
+            raise ValueError(f"dt_s must be a finite time > 0 s, got {dt_s}")
+        e = (s - s_star).reshape(-1)
+        t_exp = t_capture_s - self.camera_latency_s
+        self.servo.advance(t_now_s)
+        if self.law == "pid":
+            return self._pid_step(s, s_star, e, dt_s)
+
+        q_exp = self.servo.at(t_exp)                      # joints when the image was exposed
+        L_hat = interaction_for(self.interaction, s, s_star, self.depth_m)
+        J = feature_jacobian(L_hat, self.cVe, ee_jacobian(q_exp, self.L_m, out=self._eJe))
+        J_pinv = damped_pinv(J, self.damping)
+        lam = self.gain.for_error(e)
+        horizon = 0.0
+        q_rate = np.zeros(3)
+        if not self.ff_enabled:
+            q_dot = -lam * (J_pinv @ e)
+            q_new, at_limit = integrate_setpoint(self.q_cmd, q_dot, dt_s, self.lower_rad,
+                                                 self.upper_rad, self.max_speed_rad_s)
+        else:
+            # q* = the joint angles that would have cancelled the error at exposure time. It
+            # moves only with the disturbance (our own motion cancels out through q_exp), so
+            # its rate is q_dot* = -J^+ e_t, e_t = e_dot - J q_dot_servo (DESIGN section 3).
+            q_star = q_exp - J_pinv @ e
+            self._update_disturbance(q_star, t_exp)
+            # Predict q* to when this setpoint acts: exposure -> now (camera and measured
+            # pipeline latency) -> actuation (transport and half a servo period), led by the
+            # servo lag (a first-order lag follows r(t + lag) at r(t)). The firmware then
+            # extrapolates the setpoint with the predicted rate until the next one arrives.
+            horizon = (t_now_s - t_exp) + self.actuation_delay_s + self.servo.lag_s \
+                if self.latency_compensation else 0.0
+            q_star_pred = self._qstar_filt + self._ff_rate * horizon + 0.5 * self._ff_accel * horizon ** 2
+            q_rate = np.clip(self._ff_rate + self._ff_accel * horizon,
+                             -self.max_speed_rad_s, self.max_speed_rad_s)
+            # Feed-forward: the previous setpoint carried on at its rate; feedback: the gap to
+            # the predicted q*, closed at correction_gain (1/s). q* already holds the measured
+            # error, so a bias in the servo estimate cancels; the lambda of the P law is not
+            # used: the gap is mostly servo ripple and prediction noise, not the disturbance.
+            q_ff = self.q_cmd + (self.q_rate + 0.5 * self._ff_accel * dt_s) * dt_s
+            beta = 1.0 - math.exp(-self.correction_gain * dt_s)
+            q_target = q_ff + beta * (q_star_pred - q_ff)
+            q_dot = (q_target - self.q_cmd) / dt_s
+            q_new, at_limit = integrate_setpoint(self.q_cmd, q_dot, dt_s, self.lower_rad,
+                                                 self.upper_rad, self.max_speed_rad_s)
+        self.q_cmd = q_new
+        self.q_rate = np.where(at_limit, 0.0, q_rate)
+        return ControlOutput(q_new.copy(), q_dot, self.q_rate.copy(), at_limit, float(lam),
+                             float(np.linalg.norm(e)), horizon)
+
+    def _update_disturbance(self, q_star: np.ndarray, t_exp: float) -> None:
+        """Estimate q*, its rate and acceleration at ``t_exp`` from the recent q* samples.
+
+        A least-squares quadratic over a sliding window (Savitzky-Golay on uneven times):
+        unlike a recursive low-pass it has no lag for signals up to quadratic in time, and its
+        noise rejection is set by the window length, 1 / (2 filter_hz) seconds (>= 4 frames).
+        """
+        hist = self._qstar_hist
+        hist.append((t_exp, q_star))
+        window = 0.5 / self.ff_filter_hz
+        while len(hist) > 4 and hist[0][0] < t_exp - window:
+            hist.popleft()
+        n = len(hist)
+        if n < 3:
+            self._qstar_filt = q_star.copy()
+            self._ff_rate[:] = 0.0
+            self._ff_accel[:] = 0.0
+            return
+        tau = np.fromiter((h[0] - t_exp for h in hist), float, n)
+        Q = np.stack([h[1] for h in hist])                    # (n, 3)
+        order = 2 if n >= 5 else 1
+        A = np.vander(tau, order + 1, increasing=True)        # columns 1, tau, tau^2
+        coef, *_ = np.linalg.lstsq(A, Q, rcond=None)
+        self._qstar_filt = coef[0]
+        self._ff_rate = coef[1].copy()
+        self._ff_accel = 2.0 * coef[2] if order == 2 else np.zeros(3)
+
+    def _pid_step(self, s, s_star, e, dt_s) -> ControlOutput:
+        """Pan/tilt PID on the centroid error, in normalized coordinates (x right, y down).
+
+        The PID asks for an image-plane rate of the centroid, u = -(kp e + ki int e + kd de/dt);
+        pan and tilt rates that produce it come from the Jacobian, so the signs hold for any
+        camera mount.
+        """
+        centroid_err = (s - s_star).mean(axis=0)            # (ex, ey), normalized
+        p = self.pid
+        self._pid_int += centroid_err * dt_s
+        deriv = np.zeros(2) if self._pid_prev is None else (centroid_err - self._pid_prev) / dt_s
+        self._pid_prev = centroid_err
+        u = p.kp * centroid_err + p.ki * self._pid_int + p.kd * deriv   # 1/s, normalized
+        # Map the wanted image-plane rate of the centroid to pan (q1) and tilt (q2) through
+        # the 2x2 block of the point Jacobian at the desired centroid (roll stays put).
+        c_star = s_star.mean(axis=0, keepdims=True)
+        J = feature_jacobian(interaction_for("desired", c_star, c_star, self.depth_m),
+                             self.cVe, ee_jacobian(self.q_cmd, self.L_m))
+        q_dot = np.zeros(3)
+        J2 = J[:, :2]
+        if abs(np.linalg.det(J2)) > 1e-9:
+            q_dot[:2] = np.linalg.solve(J2, -u)
+        q_new, at_limit = integrate_setpoint(self.q_cmd, q_dot, dt_s, self.lower_rad,
+                                             self.upper_rad, self.max_speed_rad_s)
+        self.q_cmd = q_new
+        self.q_rate = np.zeros(3)
+        return ControlOutput(q_new.copy(), q_dot, self.q_rate.copy(), at_limit, float(p.kp),
+                             float(np.linalg.norm(e)), 0.0)
+
+    def hold(self) -> ControlOutput:
+        """No usable measurement: keep the last setpoint (RECOVER, FAULT)."""
+        self.q_rate = np.zeros(3)
+        return ControlOutput(self.q_cmd.copy(), np.zeros(3), np.zeros(3), (self.q_cmd <= self.lower_rad)
+                             | (self.q_cmd >= self.upper_rad), 0.0, math.nan, 0.0)
+
+
+def rotation_error_deg(H_cur_to_ref: np.ndarray, K: np.ndarray) -> float:
+    """Pointing error estimate (deg) from a pixel homography current -> reference.
+
+    For a camera that only rotates, H = K R K^-1; the rotation is recovered as the closest
+    rotation matrix to K^-1 H K scaled to unit determinant.
+    """
+    M = np.linalg.solve(K, H_cur_to_ref @ K)
+    d = np.linalg.det(M)
+    if not np.isfinite(d) or abs(d) < 1e-12:
+        return math.nan
+    M = M / np.cbrt(d)
+    U, _, Vt = np.linalg.svd(M)
+    R = U @ Vt
+    if np.linalg.det(R) < 0:
+        return math.nan
+    c = max(-1.0, min(1.0, (np.trace(R) - 1.0) / 2.0))
+    return math.degrees(math.acos(c))

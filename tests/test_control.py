@@ -1,0 +1,173 @@
+"""Control core by value: a kinematic loop with a turning base, servo lag and latency.
+
+The world: points on a plane 2 m in front of the home camera, fixed in the world. The base
+(the hand) turns about the wrist centre; the true joints follow the setpoints through a
+firmware that samples them every 20 ms and servos with a 20 ms first-order lag; frames are
+exposed 22 ms before their capture stamp and processed in 2 ms. Nothing here is the
+simulator: it is the smallest world in which the laws' lag and the feed-forward's
+compensation show as numbers.
+"""
+
+import math
+
+import numpy as np
+import pytest
+
+from gimbal_vbac.config import SIM_CONFIG, load_config, replace_in
+from gimbal_vbac.control import ControlCore, ServoModel, rotation_error_deg
+from gimbal_vbac.ibvs import _project, _target_points
+from gimbal_vbac.kinematics import (forward_kinematics, homogeneous, invert_homogeneous, rotation_angle,
+                                   rpy_deg_to_matrix, so3_exp)
+
+FPS = 45.0
+CAM_LAT = 0.022
+PROC = 0.002
+
+
+def run_loop(law, base_rate_rad_s, t_end=4.0, lam=6.0, seed=0, sine_hz=None):
+    cfg = load_config(SIM_CONFIG)
+    cfg = replace_in(cfg, "control.law", law)
+    cfg = replace_in(cfg, "control.gain", type(cfg.control.gain)(lam, lam, 0.0))
+    core = ControlCore(cfg)
+    L = cfg.kinematics.wrist_offset_m
+    q_home = np.radians(cfg.kinematics.home_deg)
+    P_c = _target_points(2.0, 0.3, 4)
+    mount = cfg.kinematics.camera_mount
+    eMc = invert_homogeneous(homogeneous(rpy_deg_to_matrix(*mount.rpy_deg), np.asarray(mount.translation_m)))
+    T_home = forward_kinematics(q_home, L) @ eMc            # camera pose at home, base frame
+    P_w = P_c @ T_home[:3, :3].T + T_home[:3, 3]
+    s_star, _ = _project(invert_homogeneous(T_home), P_w)
+
+    def base_R(t):
+        ang = base_rate_rad_s * t if sine_hz is None else \
+            base_rate_rad_s / (2 * math.pi * sine_hz) * math.sin(2 * math.pi * sine_hz * t)
+        return so3_exp(np.array([0.0, 0.0, ang]))
+
+    # True servos: at each 20 ms period (random phase) the firmware takes the last setpoint
+    # received and extrapolates it with its rate (capped at 60 ms); the servo lags 20 ms.
+    rng = np.random.default_rng(seed)
+    phase = rng.uniform(0, 0.02)
+    q_true = q_home.copy()
+    target = q_home.copy()
+    pending = []              # (t_write, q, rate) not yet received
+    active = (0.0, q_home.copy(), np.zeros(3))
+    core.reset(q_home, 0.0)
+    dt_sim = 0.0005
+    t = 0.0
+    next_frame = 1.0 / FPS
+    errs = []
+    hist = []                 # (t, q_true) for exposure lookup
+    next_period = phase
+    while t < t_end:
+        t += dt_sim
+        if t >= next_period:
+            next_period += 0.02
+            while pending and pending[0][0] <= t:
+                active = pending.pop(0)
+            t_rx, q_sp, rate = active
+            target = q_sp + rate * min(t - t_rx, 0.060)
+        q_true = target + (q_true - target) * math.exp(-dt_sim / 0.02)
+        hist.append((t, q_true.copy()))
+        if t >= next_frame:
+            t_cap = next_frame
+            next_frame += 1.0 / FPS
+            t_exp = t_cap - CAM_LAT
+            q_exp = min(hist, key=lambda h: abs(h[0] - t_exp))[1]
+            T = np.eye(4)
+            T[:3, :3] = base_R(t_exp)
+            T = T @ forward_kinematics(q_exp, L) @ eMc
+            s, _ = _project(invert_homogeneous(T), P_w)
+            # pointing error: camera orientation vs. the reference (home with base at rest)
+            errs.append((t_exp, math.degrees(rotation_angle(T[:3, :3] @ T_home[:3, :3].T))))
+            out = core.step(s, s_star, t_cap, t_cap + PROC, 1.0 / FPS)
+            pending.append((t_cap + PROC, out.q_cmd_rad.copy(), out.q_rate_rad_s.copy()))
+            core.commanded(t_cap + PROC)
+            if len(hist) > 400:
+                del hist[:200]
+    e = np.array(errs)
+    return e[:, 0], e[:, 1]
+
+
+def steady(t, e, after=2.0):
+    return e[t > after]
+
+
+# 20 deg/s for 4 s = 80 deg of base yaw: within the +-90 deg yaw limit.
+def test_proportional_lags_by_rate_over_gain():
+    w = math.radians(20.0)
+    for lam in (4.0, 8.0):
+        t, e = run_loop("proportional", w, lam=lam)
+        ss = steady(t, e).mean()
+        # The setpoint ramps at omega only when lambda * error = omega: error = omega / lambda.
+        assert ss == pytest.approx(20.0 / lam, rel=0.05), (lam, ss)
+
+
+def test_feedforward_removes_constant_rate_lag():
+    w = math.radians(20.0)
+    t, e_p = run_loop("proportional", w)
+    t2, e_f = run_loop("feedforward", w)
+    ss_f = steady(t2, e_f)
+    # What is left is the ripple of 50 Hz servo pulses through a 20 ms lag (~0.07 deg p-p at
+    # 20 deg/s), against omega/lambda = 3.3 deg for the proportional law.
+    assert ss_f.max() < 0.1, ss_f.max()
+    assert ss_f.mean() < 0.02 * steady(t, e_p).mean()
+
+
+def test_feedforward_tracks_sine_within_a_degree():
+    w = math.radians(60.0)  # 0.5 Hz, 60 deg/s peak (the issue's sine profile)
+    t, e_f = run_loop("feedforward", w, t_end=6.0, sine_hz=0.5)
+    t, e_p = run_loop("proportional", w, t_end=6.0, sine_hz=0.5)
+    # the servo ripple at 60 deg/s is ~0.44 deg p-p; the proportional law lags ~10 deg
+    assert steady(t, e_f).max() < 0.8
+    assert steady(t, e_p).max() > 10 * steady(t, e_f).max()
+
+
+def test_pid_centres_pan_tilt():
+    t, e = run_loop("pid", math.radians(10.0), t_end=5.0)
+    assert np.isfinite(e).all() and steady(t, e, 4.0).max() < 3.0
+
+
+def test_hold_keeps_setpoint():
+    core = ControlCore(load_config(SIM_CONFIG))
+    q = np.radians([5.0, 80.0, -3.0])
+    core.reset(q, 1.0)
+    np.testing.assert_array_equal(core.hold().q_cmd_rad, q)
+
+
+def test_step_rejects_bad_shapes():
+    core = ControlCore(load_config(SIM_CONFIG))
+    with pytest.raises(ValueError, match="N>=3"):
+        core.step(np.zeros((2, 2)), np.zeros((2, 2)), 0.0, 0.0, 0.02)
+    with pytest.raises(ValueError, match="dt_s"):
+        core.step(np.zeros((4, 2)), np.zeros((4, 2)), 0.0, 0.0, 0.0)
+
+
+def test_servo_model_first_order_lag():
+    m = ServoModel(np.zeros(3), 0.0, delay_s=0.01, lag_s=0.02)
+    m.command(0.0, np.ones(3))
+    m.advance(0.01)
+    np.testing.assert_allclose(m.at(0.01), 0.0, atol=1e-12)          # not yet picked up
+    q = m.advance(0.03)
+    np.testing.assert_allclose(q, 1 - math.exp(-1.0), rtol=1e-9)      # one lag later
+    np.testing.assert_allclose(m.predict(0.03, 0.02), 1 - math.exp(-2.0), rtol=1e-9)
+    np.testing.assert_allclose(m.at(0.02), 1 - math.exp(-0.5), rtol=1e-9)   # from the history
+
+
+def test_servo_model_ramp_and_cap():
+    """A ramp target r = b t: the lag follows at b (t - tau) - b tau e^(-t/tau) ... until the cap."""
+    tau, b = 0.02, 2.0
+    m = ServoModel(np.zeros(3), 0.0, delay_s=0.0, lag_s=tau, extrapolation_cap_s=0.06)
+    m.command(0.0, np.zeros(3), np.full(3, b))
+    t = 0.05
+    expected = b * (t - tau) + b * tau * math.exp(-t / tau)
+    np.testing.assert_allclose(m.advance(t), expected, rtol=1e-9)
+    # after the cap the target stops at b * 0.06 and the joint settles there
+    np.testing.assert_allclose(m.advance(1.0), b * 0.06, rtol=1e-6)
+
+
+def test_rotation_error_from_homography():
+    K = np.array([[277.0, 0, 160], [0, 277.0, 120], [0, 0, 1]])
+    R = so3_exp(np.radians([1.0, -2.0, 0.5]))
+    H = K @ R @ np.linalg.inv(K) * 3.7   # any scale
+    expected = math.degrees(rotation_angle(R))
+    assert rotation_error_deg(H, K) == pytest.approx(expected, abs=1e-9)
