@@ -1,0 +1,553 @@
+"""Simulated firmware against the shared vectors -- and the vectors against the spec.
+
+The vectors are generated from SimulatedFirmware, so replaying them alone would prove only
+that the code agrees with itself. The tests below also decode the expected replies and check
+them against values computed here, independently, from PROTOCOL.md: the slew law
+(step = max(1, max_speed * 20 // 1000) per 20 ms period), the failsafe timing, the counters
+and the flags.
+"""
+
+import importlib.util
+import json
+import os
+import random
+import select
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from gimbal_vbac import protocol as P
+from gimbal_vbac.simtarget import (EEPROM_SIZE, PERIOD_MS, PtySimTarget, SimTargetRunner,
+                                   SimulatedFirmware, encode_eeprom_record)
+
+REPO = Path(__file__).resolve().parent.parent
+VECTOR_FILE = REPO / "tests" / "vectors" / "protocol_vectors.json"
+VECTORS = json.loads(VECTOR_FILE.read_text())
+SCRIPTS = {s["name"]: s for s in VECTORS["scripts"]}
+
+
+def load_generator():
+    spec = importlib.util.spec_from_file_location("gen_protocol_vectors",
+                                                  REPO / "tools" / "gen_protocol_vectors.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def decode_all(hexstr: str) -> list[tuple[int, P.Message | tuple]]:
+    dec = P.FrameDecoder()
+    out = []
+    for item in dec.feed(bytes.fromhex(hexstr)):
+        if isinstance(item, P.Frame):
+            try:
+                out.append((item.seq, P.decode_message(item)))
+            except P.ProtocolError:
+                out.append((item.seq, ("raw", item.type, item.payload)))
+    return out
+
+
+def replies(name: str) -> list[tuple[int, list]]:
+    """(t_ms, decoded replies) per step of a script; resets appear as (None, [])."""
+    return [(None, []) if s.get("reset") else (s["t_ms"], [m for _, m in decode_all(s["expect"])])
+            for s in SCRIPTS[name]["steps"]]
+
+
+def statuses(name: str) -> list[tuple[int, P.Status]]:
+    return [(t, m) for t, ms in replies(name) for m in ms if isinstance(m, P.Status)]
+
+
+def naks(name: str) -> list[tuple[int, int]]:
+    return [(m.rejected_type, m.code) for _, ms in replies(name) for m in ms
+            if isinstance(m, P.Nak)]
+
+
+def slew(start: int, target: int, periods: int, step: int) -> int:
+    """Independent slew law: move by at most `step` per period."""
+    d = target - start
+    return target if abs(d) <= periods * step else start + (periods * step if d > 0 else -periods * step)
+
+
+def periods_between(t0: int, t1: int) -> int:
+    """Period ends 20k with t0 < 20k <= t1."""
+    return t1 // PERIOD_MS - t0 // PERIOD_MS
+
+
+FULL = 12000 * 20 // 1000     # 240 ticks per period at the default 12000 ticks/s
+
+
+# ---- the vectors file -----------------------------------------------------------------------
+
+def test_vectors_file_format():
+    assert VECTORS["protocol_version"] == P.PROTOCOL_VERSION == 1
+    assert set(VECTORS) == {"protocol_version", "crc", "cobs", "frames", "scripts"}
+    for sc in VECTORS["scripts"]:
+        assert set(sc) == {"name", "eeprom", "steps"}
+        assert sc["eeprom"] == "erased" or len(bytes.fromhex(sc["eeprom"])) <= EEPROM_SIZE
+        t = 0
+        for stp in sc["steps"]:
+            if stp.get("reset"):
+                assert stp == {"reset": True}
+                t = 0
+                continue
+            assert set(stp) == {"t_ms", "host", "expect"}
+            assert isinstance(stp["t_ms"], int) and stp["t_ms"] >= t
+            t = stp["t_ms"]
+            bytes.fromhex(stp["host"]), bytes.fromhex(stp["expect"])
+    for f in VECTORS["frames"]:
+        assert set(f) == {"name", "type", "seq", "payload", "wire"}
+
+
+def test_vectors_regenerate_identically():
+    gen = load_generator()
+    assert gen.render() == VECTOR_FILE.read_text(), \
+        "tests/vectors/protocol_vectors.json is stale: run tools/gen_protocol_vectors.py"
+
+
+@pytest.mark.parametrize("name", list(SCRIPTS))
+def test_simulated_firmware_replays_script(name):
+    sc = SCRIPTS[name]
+    fw = SimulatedFirmware(None if sc["eeprom"] == "erased" else bytes.fromhex(sc["eeprom"]))
+    for i, stp in enumerate(sc["steps"]):
+        if stp.get("reset"):
+            fw.reset()
+            continue
+        fw.advance_to(stp["t_ms"])
+        got = fw.receive(bytes.fromhex(stp["host"]))
+        assert got.hex() == stp["expect"], f"{name} step {i} (t={stp['t_ms']} ms)"
+
+
+def test_simulated_firmware_replays_byte_by_byte():
+    """Fragmented delivery gives the same replies (receive() is a stream)."""
+    for name, sc in SCRIPTS.items():
+        fw = SimulatedFirmware(None if sc["eeprom"] == "erased" else bytes.fromhex(sc["eeprom"]))
+        for stp in sc["steps"]:
+            if stp.get("reset"):
+                fw.reset()
+                continue
+            fw.advance_to(stp["t_ms"])
+            got = b"".join(fw.receive(bytes((b,))) for b in bytes.fromhex(stp["host"]))
+            assert got.hex() == stp["expect"], name
+
+
+def test_generic_invariants_of_all_scripts():
+    """Replies answer requests in order with the request's seq; NAKs name the request type;
+    uptime equals the step time; pulses stay inside the calibrated range."""
+    def messages(dec, hexstr):
+        out = []
+        for item in dec.feed(bytes.fromhex(hexstr)):
+            if isinstance(item, P.Frame):
+                try:
+                    out.append((item.seq, P.decode_message(item)))
+                except P.ProtocolError:
+                    out.append((item.seq, ("raw", item.type, item.payload)))
+        return out
+
+    for name, sc in SCRIPTS.items():
+        host_dec = P.FrameDecoder()       # a frame may span steps
+        for stp in sc["steps"]:
+            if stp.get("reset"):
+                host_dec = P.FrameDecoder()
+                continue
+            reqs = messages(host_dec, stp["host"])
+            reps = decode_all(stp["expect"])
+            req_seqs = [s for s, _ in reqs]
+            rep_seqs = [s for s, _ in reps]
+            it = iter(req_seqs)
+            assert all(s in it for s in rep_seqs), f"{name}: replies out of request order"
+            by_seq = {s: m for s, m in reqs}
+            for seq, m in reps:
+                req = by_seq[seq]
+                rtype = req.TYPE if isinstance(req, P.Message) else req[1]
+                if isinstance(m, P.Nak):
+                    assert m.rejected_type == rtype
+                elif isinstance(m, P.Ack):
+                    assert m.acked_type == rtype
+                elif isinstance(m, P.Status):
+                    assert rtype == P.GetStatus.TYPE and m.uptime_ms == stp["t_ms"]
+                    assert all(500 <= p <= 5200 for p in m.pulses_ticks)
+                elif isinstance(m, P.HelloReply):
+                    assert rtype == P.Hello.TYPE and m.protocol_version == 1
+                    assert m.fw_version == (0, 1, 0) and m.servo_count == 3
+                elif isinstance(m, P.Pong):
+                    assert rtype == P.Ping.TYPE and m.data == req.data
+            # Every request but SET_TARGETS gets exactly one reply; SET_TARGETS none or a NAK.
+            for seq, req in reqs:
+                n = rep_seqs.count(seq)
+                if isinstance(req, P.SetTargets):
+                    assert n <= 1
+                elif len(set(req_seqs)) == len(req_seqs):
+                    assert n == 1, f"{name}: {req} got {n} replies"
+
+
+def test_vector_coverage():
+    """The scripts exercise every NAK code but EEPROM failure, and every message type."""
+    codes = {c for name in SCRIPTS for _, c in naks(name)}
+    assert codes == {1, 2, 3, 4, 5}
+    sent = {m.TYPE for sc in VECTORS["scripts"] for stp in sc["steps"] if not stp.get("reset")
+            for _, m in decode_all(stp["host"]) if isinstance(m, P.Message)}
+    assert {t for t in P._MESSAGES if t < 0x80} <= sent
+
+
+# ---- the vectors, checked against the spec by hand-computed values ----------------------------
+
+def test_vector_handshake_defaults():
+    (t0, (hr,)), *_ = replies("handshake")
+    assert hr.flags == 0 and hr.timeout_ms == 250 and hr.action == P.FailsafeAction.HOLD
+    assert hr.calibrations == (P.ServoCalibration(1200, 4800, 3000, 1, 12000),) * 3
+    assert [s.pulses_ticks for _, s in statuses("handshake")] == [(3000, 3000, 3000)] * 2
+    assert isinstance(replies("handshake")[2][1][0], P.Pong)   # lone 0x00s ignored
+
+
+def test_vector_version_mismatch():
+    r = replies("hello_version_mismatch")
+    assert r[0][1][0].protocol_version == 1                   # the firmware's own version
+    assert naks("hello_version_mismatch")[:4] == [(2, 5), (3, 5), (5, 5), (2, 5)]
+    assert isinstance(r[7][1][0], P.Ack)                      # ENABLE after a good HELLO
+    assert naks("hello_version_mismatch")[-1] == (1, 2)       # empty HELLO
+    assert statuses("hello_version_mismatch")[-1][1].enabled
+
+
+def test_vector_slew_law():
+    st_ = dict(statuses("enable_set_targets_slew"))
+    # SET_TARGETS at t=1: (+1000, -1000, +100) from 3000.
+    for t in (19, 20, 45, 100):
+        n = periods_between(1, t)
+        assert st_[t].pulses_ticks == (slew(3000, 4000, n, FULL), slew(3000, 2000, n, FULL),
+                                       slew(3000, 3100, n, FULL)), t
+    assert st_[20].pulses_ticks == (3240, 2760, 3100)
+    # New target at t=101 (-500, 0, 0): from (4000, 2000, 3100).
+    for t in (160, 230):
+        n = periods_between(101, t)
+        assert st_[t].pulses_ticks == (slew(4000, 2500, n, FULL), slew(2000, 3000, n, FULL),
+                                       slew(3100, 3000, n, FULL))
+
+
+def test_vector_disable_keeps_pulse_and_enable_does_not_move():
+    st_ = dict(statuses("enable_disable_keeps_pulse"))
+    two = 2 * FULL
+    assert st_[100].pulses_ticks == (3000 + two, 3000 + two, 3000 - two) and not st_[100].enabled
+    assert st_[150].pulses_ticks == st_[100].pulses_ticks and st_[150].enabled
+    assert st_[180].pulses_ticks == (slew(3480, 3000, 2, FULL),) * 2 + (slew(2520, 3000, 2, FULL),)
+
+
+def test_vector_max_step():
+    st_ = dict(statuses("max_step"))
+    assert st_[60].pulses_ticks == (3150, 2850, 3150)         # 3 x 50
+    assert st_[80].pulses_ticks == (3150 + FULL, 2850 - FULL, 3150 + FULL)
+    assert st_[100].pulses_ticks == (3390 + FULL, 2610 - FULL, 3390 + FULL)
+    assert st_[120].pulses_ticks == (3630 - FULL, 2370 + FULL, 3630 - FULL)   # 1000 > 240
+    assert st_[140].pulses_ticks == (3390 - 7, 2610 + 7, 3390 - 7)
+    assert st_[160].pulses_ticks == (3383 - FULL, 2617 + FULL, 3383 - FULL)  # HOME: full speed
+
+
+def test_vector_clamp_and_at_limit():
+    st_ = dict(statuses("clamp_at_limit_direction"))
+    # servo 0: 3000 + 2000 -> 4800 (limit); servo 1: 3000 - 32768 -> 1200 (limit);
+    # servo 2 has direction -1: 3000 - 500 = 2500 (in range).
+    assert st_[2].at_limit == (True, True, False) and st_[2].pulses_ticks == (3000,) * 3
+    assert st_[200].pulses_ticks == (4800, 1200, 2500)
+    assert st_[202].at_limit == (True, False, True)           # 32767 and -(-32768) both clamp
+    assert st_[204].at_limit == (False, False, False)
+
+
+def test_vector_sequence_counters():
+    st_ = dict(statuses("sequence_dropped_out_of_order"))
+    assert (st_[7].dropped, st_[7].out_of_order) == (2, 3)    # seq 3,4 lost; 4, 5, 3 stale
+    assert st_[40].pulses_ticks[0] == 3300                    # stale -900 was never applied
+    assert st_[41].dropped == 2 + 127                         # d = 128
+    assert st_[42].out_of_order == 4                          # d = 129
+    assert st_[43].dropped == 129 + 119                       # 135 -> 255
+    assert st_[44].dropped == 248 and st_[44].out_of_order == 4   # 255 -> 0 wraps in order
+    assert st_[46].dropped == 248 and st_[46].out_of_order == 4   # HELLO 77 restarts tracking
+    pong = [m for _, ms in replies("sequence_dropped_out_of_order") for m in ms
+            if isinstance(m, P.Pong)]
+    assert pong == [P.Pong(b"\x03")]                          # stale non-setpoints still run
+    assert all(s.dropped == s.out_of_order == 0
+               for _, s in statuses("sequence_first_frame_after_reset"))
+
+
+def test_vector_crc_and_framing_errors():
+    st_ = dict(statuses("crc_and_framing_errors_resync"))
+    assert (st_[3].crc_errors, st_[3].framing_errors) == (2, 0)
+    assert st_[6].framing_errors == 3          # short body, bad COBS, overlong
+    assert st_[9].framing_errors == 4          # overflow across steps counted once
+    assert st_[11].framing_errors == 5         # junk glued to a frame
+    assert st_[16].framing_errors == 6         # 41-byte body
+    assert st_[60].pulses_ticks == (3000, 3000, 3000)   # corrupt SET_TARGETS never applied
+    r = dict(replies("crc_and_framing_errors_resync"))
+    assert r[1] == [] and r[2] == [] and r[12] == [] and r[13] == [P.Pong(b"frag")]
+    assert r[14] == [P.Nak(P.Ping.TYPE, P.NakCode.LENGTH)]    # 40-byte body is a frame
+
+
+def test_vector_failsafe_hold():
+    st_ = dict(statuses("failsafe_hold_latched_then_clear"))
+    # SET_TARGETS at t=10 with max_step 50; last valid frame t=10, timeout 250: the check at
+    # the period end 260 latches before that period's update, so periods 20..240 ran: 12.
+    n = periods_between(10, 240)
+    assert n == 12
+    held = (3000 + 50 * n, 3000 - 50 * n, 3000 + 50 * n)
+    assert st_[300].pulses_ticks == held and st_[300].failsafe and st_[300].enabled
+    assert naks("failsafe_hold_latched_then_clear") == [(2, 4), (3, 4), (5, 4), (3, 4)]
+    assert st_[305].failsafe and not st_[305].enabled         # latched across DISABLE
+    assert not st_[307].failsafe
+    # After CLEAR + ENABLE + SET_TARGETS(0) at t=309: from the held pulses, no jump.
+    for t in (325, 345):
+        k = periods_between(309, t)
+        assert st_[t].pulses_ticks == tuple(slew(p, 3000, k, FULL) for p in held)
+
+
+def test_vector_failsafe_boundary():
+    st_ = dict(statuses("failsafe_boundary"))
+    assert not st_[1000].failsafe and not st_[1249].failsafe and not st_[1498].failsafe
+    assert st_[1748].failsafe                                  # 1748 - 1498 == 250
+    assert not st_[1800].failsafe
+
+
+def test_vector_failsafe_home_quarter_speed():
+    st_ = dict(statuses("failsafe_home_quarter_speed"))
+    quarter = FULL // 4
+    # Last valid frame (PING) at 90, timeout 100: latched at the 200 check; the 200 update is
+    # the first home step. Pulses were at (4000, 2000) since period 100.
+    for t in (250, 400):
+        k = periods_between(180, t)
+        assert st_[t].pulses_ticks == (slew(4000, 3000, k, quarter), slew(2000, 3000, k, quarter),
+                                       3000)
+        assert st_[t].failsafe
+    assert st_[450].pulses_ticks == st_[400].pulses_ticks and not st_[450].failsafe
+    assert st_[481].pulses_ticks == tuple(slew(p, 3000, periods_between(451, 481), FULL)
+                                          for p in st_[450].pulses_ticks)
+
+
+def test_vector_failsafe_release():
+    st_ = dict(statuses("failsafe_release"))
+    assert st_[100].failsafe and not st_[100].enabled
+    assert st_[100].pulses_ticks == (3200, 3000, 2800)
+    assert naks("failsafe_release") == [(2, 4), (2, 4)]        # latched, then disabled
+    assert st_[125].pulses_ticks == (3000, 3000, 3000) and st_[125].enabled
+
+
+def test_vector_calibration_validation():
+    assert naks("set_calibration_validation") == [(6, 3)] * 9 + [(6, 2)] * 2 + \
+        [(11, 3)] * 3 + [(11, 2)]
+    hellos = [m for _, ms in replies("set_calibration_validation") for m in ms
+              if isinstance(m, P.HelloReply)]
+    assert hellos[1].calibrations[0] == P.ServoCalibration(500, 5200, 2999, 1, 1)
+    assert hellos[1].calibrations[2] == P.ServoCalibration(3200, 4000, 3500, -1, 12000)
+    (t, s), = statuses("set_calibration_validation")
+    assert s.pulses_ticks == (3000, 3000, 3200)                # re-clamped into 3200..4000
+    assert (hellos[2].timeout_ms, hellos[2].action) == (60000, P.FailsafeAction.HOME)
+    st2 = dict(statuses("set_calibration_reclamps_while_enabled"))
+    assert st2[102].pulses_ticks[1] == 3800 and st2[102].at_limit == (False, True, False)
+    assert st2[160].pulses_ticks[1] == 3800 - 3 * (1000 * 20 // 1000)
+
+
+def test_vector_save_calibration_survives_reset():
+    r = replies("save_calibration_then_reset")
+    (t, after), = [x for x in r if x[1] and isinstance(x[1][0], P.HelloReply)][1:]
+    hr = after[0]
+    assert hr.calibration_from_eeprom and hr.flags == P.HELLO_CAL_EEPROM
+    assert hr.calibrations[1] == P.ServoCalibration(1000, 5000, 2900, -1, 6000)
+    assert (hr.timeout_ms, hr.action) == (500, P.FailsafeAction.HOME)
+    st_ = statuses("save_calibration_then_reset")
+    assert st_[0][1].calibration_from_eeprom                   # set by SAVE
+    assert st_[1][1].pulses_ticks == (3100, 2800, 3100)        # direction -1 on servo 1
+    assert st_[2][1].pulses_ticks == (3000, 2900, 3000) and not st_[2][1].enabled
+    assert st_[2][1].uptime_ms == 5
+
+
+def test_vector_eeprom_images():
+    hr = replies("eeprom_valid_record")[0][1][0]
+    assert hr.calibration_from_eeprom and hr.timeout_ms == 1000 and hr.action == 2
+    assert hr.calibrations[2] == P.ServoCalibration(800, 5200, 2000, -1, 400)
+    for name in ("eeprom_bad_crc_defaults", "eeprom_invalid_values_defaults",
+                 "eeprom_bad_magic_defaults"):
+        hr = replies(name)[0][1][0]
+        assert not hr.calibration_from_eeprom
+        assert hr.calibrations == (P.ServoCalibration(),) * 3 and hr.timeout_ms == 250
+
+
+def test_eeprom_record_layout_literal():
+    rec = encode_eeprom_record((P.ServoCalibration(),) * 3, 250, 0)
+    assert len(rec) == 35
+    assert rec[:3].hex(" ") == "56 47 01"
+    assert rec[3:12].hex(" ") == "b0 04 c0 12 b8 0b 01 e0 2e"
+    assert rec[30:33].hex(" ") == "fa 00 00"
+    assert int.from_bytes(rec[33:], "little") == P.crc16_ccitt_false(rec[:33])
+    fw = SimulatedFirmware()
+    fw.receive(P.encode_frame(P.SaveCalibration(), 0))
+    assert bytes(fw.eeprom[:35]) == rec and fw.eeprom[35:] == b"\xff" * (EEPROM_SIZE - 35)
+
+
+def test_vector_unknown_and_length_naks():
+    assert naks("unknown_type_nak") == [(0x00, 1), (0x0C, 1), (0x7F, 1), (0x80, 1), (0x88, 1),
+                                        (0xFF, 1)]
+    assert naks("bad_length_nak") == [(3, 2), (4, 2), (5, 2), (8, 2), (7, 2), (10, 2),
+                                      (2, 2), (2, 2), (2, 2), (11, 2), (2, 2)]
+    assert naks("ping_pong") == [(9, 2)]
+    assert naks("state_nak_and_home") == [(2, 4), (5, 4)]
+    st_ = dict(statuses("state_nak_and_home"))
+    assert st_[60].pulses_ticks == (3600, 2400, 3300)
+    assert st_[100].pulses_ticks == tuple(slew(p, 3000, 2, FULL) for p in (3600, 2400, 3300))
+
+
+# ---- SimulatedFirmware API ------------------------------------------------------------------
+
+def test_clock_is_monotonic_and_reset_restarts_it():
+    fw = SimulatedFirmware()
+    fw.advance_to(100)
+    with pytest.raises(ValueError, match="clock cannot go back: now 100 ms, asked 99 ms"):
+        fw.advance_to(99)
+    fw.reset()
+    assert fw.now_ms == 0 and not fw.enabled and fw.pulses_ticks == (3000, 3000, 3000)
+
+
+def test_counters_saturate_at_u16():
+    fw = SimulatedFirmware()
+    fw.receive(b"\x01\x00" * 65540)          # 65540 empty-body frames: framing errors
+    assert fw.counters.framing_errors == 0xFFFF
+    (f,) = P.FrameDecoder().feed(fw.receive(P.encode_frame(P.GetStatus(), 0)))
+    assert P.decode_message(f).framing_errors == 0xFFFF
+
+
+def test_pulses_us_and_properties():
+    fw = SimulatedFirmware()
+    fw.receive(P.encode_frame(P.Enable(), 0) + P.encode_frame(P.SetTargets((1, -1, 2)), 1))
+    fw.advance_to(20)
+    assert fw.pulses_ticks == (3001, 2999, 3002)
+    assert fw.pulses_us == (1500.5, 1499.5, 1501.0)
+    assert fw.targets_ticks == (3001, 2999, 3002)
+    assert fw.enabled and not fw.failsafe and fw.version_ok
+
+
+def test_eeprom_image_too_big():
+    with pytest.raises(ValueError, match="EEPROM image of 1025 bytes, expected at most 1024"):
+        SimulatedFirmware(b"\x00" * 1025)
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.lists(st.binary(max_size=60), max_size=10), st.integers(0, 2**32 - 1))
+def test_garbage_never_applies_a_setpoint(chunks, seed):
+    """Random bytes (frames failing CRC/length checks) never move a target."""
+    fw = SimulatedFirmware()
+    fw.receive(P.encode_frame(P.Enable(), 0))
+    before = fw.targets_ticks
+    rng = random.Random(seed)
+    good = P.encode_frame(P.SetTargets((500, 500, 500)), 1)
+    for c in chunks:
+        # Corrupt a real setpoint frame somewhere inside the garbage (one bit).
+        bad = bytearray(good)
+        k = rng.randrange(len(bad) - 1)
+        bit = rng.randrange(8)
+        if bad[k] == 1 << bit:            # keep it COBS (no 0x00 inside): flip another bit
+            bit = (bit + 1) % 8
+        bad[k] ^= 1 << bit
+        out = fw.receive(c + b"\x00" + bytes(bad))
+        P.FrameDecoder().feed(out)
+        if fw.targets_ticks != before:
+            # Only possible if a frame really passed the CRC: then it must be a SET_TARGETS
+            # whose body checks out.
+            pytest.fail(f"setpoint applied from corrupt input {c.hex()} {bytes(bad).hex()}")
+
+
+# ---- real-time runners ----------------------------------------------------------------------
+
+def _exchange(fd: int, data: bytes, want: int, timeout_s: float = 2.0) -> list[P.Message]:
+    os.write(fd, data)
+    dec = P.FrameDecoder()
+    got: list[P.Message] = []
+    deadline = time.monotonic() + timeout_s
+    while len(got) < want and time.monotonic() < deadline:
+        r, _, _ = select.select([fd], [], [], 0.05)
+        if r:
+            got += [P.decode_message(f) for f in dec.feed(os.read(fd, 4096))
+                    if isinstance(f, P.Frame)]
+    return got
+
+
+def test_pty_target_thread_answers_and_failsafes_on_wall_clock():
+    with PtySimTarget() as target:
+        fd = os.open(target.path, os.O_RDWR | os.O_NOCTTY)
+        try:
+            (hr,) = _exchange(fd, P.encode_frame(P.Hello(1), 0), 1)
+            assert isinstance(hr, P.HelloReply)
+            msgs = _exchange(fd, P.encode_frame(P.SetFailsafe(40, 0), 1)
+                             + P.encode_frame(P.Enable(), 2), 2)
+            assert msgs == [P.Ack(0x0B), P.Ack(0x03)]
+            time.sleep(0.12)                  # silence > 40 ms: the runner latches on its own
+            assert target.firmware.failsafe
+            (st_,) = _exchange(fd, P.encode_frame(P.GetStatus(), 3), 1)
+            assert st_.failsafe and st_.uptime_ms >= 100
+        finally:
+            os.close(fd)
+
+
+async def test_pty_target_asyncio_driver():
+    import asyncio
+    async with PtySimTarget() as target:
+        fd = os.open(target.path, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+        try:
+            os.write(fd, P.encode_frame(P.Ping(b"as"), 0))
+            dec, got = P.FrameDecoder(), []
+            for _ in range(100):
+                await asyncio.sleep(0.01)
+                try:
+                    got += dec.feed(os.read(fd, 100))
+                except BlockingIOError:
+                    continue
+                if got:
+                    break
+            assert P.decode_message(got[0]) == P.Pong(b"as")
+        finally:
+            os.close(fd)
+
+
+def test_runner_on_socketpair_stops_at_eof():
+    import socket
+    a, b = socket.socketpair()
+    runner = SimTargetRunner(a.fileno()).start_thread()
+    try:
+        (pong,) = _exchange(b.fileno(), P.encode_frame(P.Ping(b"x"), 0), 1)
+        assert pong == P.Pong(b"x")
+        b.close()
+        runner._thread.join(2.0)
+        assert runner.peer_closed
+    finally:
+        runner.stop()
+        a.close()
+
+
+def test_sim_target_cli_prints_pty_path_and_serves(tmp_path):
+    import subprocess
+    link = tmp_path / "gimbal"
+    eeprom = tmp_path / "eeprom.bin"
+    proc = subprocess.Popen([sys.executable, "-m", "gimbal_vbac.simtarget", "--link", str(link),
+                             "--eeprom", str(eeprom)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        path = proc.stdout.readline().strip()
+        assert path == str(link) and os.path.islink(link)
+        fd = os.open(path, os.O_RDWR | os.O_NOCTTY)
+        try:
+            msgs = _exchange(fd, P.encode_frame(P.SaveCalibration(), 0), 1, timeout_s=5)
+            assert msgs == [P.Ack(P.SaveCalibration.TYPE)]
+        finally:
+            os.close(fd)
+    finally:
+        proc.terminate()
+        proc.wait(5)
+    assert proc.returncode == 0, proc.stderr.read()
+    assert not os.path.exists(link)
+    assert eeprom.read_bytes()[:3] == b"\x56\x47\x01"       # SAVE persisted to the image file
+
+
+def test_sim_target_cli_bad_flags_one_line():
+    import subprocess
+    r = subprocess.run([sys.executable, "-m", "gimbal_vbac.simtarget", "--socket", "nope"],
+                       capture_output=True, text=True, timeout=20)
+    assert r.returncode == 2
+    assert r.stderr.strip().splitlines() == [
+        "gimbal-vbac sim-target: --socket: expected HOST:PORT (e.g. 127.0.0.1:5760), got 'nope'"]
