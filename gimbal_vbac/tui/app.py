@@ -1,0 +1,118 @@
+"""The touchscreen UI application: renders controller snapshots, sends operator commands.
+
+The App holds a :class:`~gimbal_vbac.telemetry.ControllerHandle` — the controller itself (in
+process) or a :class:`~gimbal_vbac.control_socket.ControlClient` (out of process); both have
+``snapshot()`` and ``async command()``. A timer reads ``snapshot()`` at ``refresh_hz`` (at most
+10 Hz) and hands it down to the screens; nothing is rendered per telemetry message, so the
+controller's frame rate never drives the UI's work.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from pathlib import Path
+
+from textual.app import App
+
+from ..telemetry import Command, CommandResult, ControllerHandle, Telemetry
+from .messages import CommandRequested
+from .screens import LogScreen, MainScreen, SettingsScreen
+
+MAX_REFRESH_HZ = 10.0
+MAX_EVENTS = 1000
+
+
+class GimbalApp(App[int]):
+    """gimbal-vbac operator UI. ``run()`` returns 0 (the UI never decides the controller's fate)."""
+
+    CSS_PATH = "app.tcss"
+    TITLE = "gimbal-vbac"
+    ENABLE_COMMAND_PALETTE = False
+
+    def __init__(self, handle: ControllerHandle, *, config_path: str | Path | None = None,
+                 refresh_hz: float = MAX_REFRESH_HZ):
+        super().__init__()
+        self.handle = handle
+        self.config_path = str(config_path) if config_path else None
+        self.refresh_hz = min(float(refresh_hz), MAX_REFRESH_HZ)
+        self.events: deque[str] = deque(maxlen=MAX_EVENTS)
+        self._main = MainScreen()
+        self._last: Telemetry | None = None
+        self._last_connected = True
+
+    @property
+    def main_screen(self) -> MainScreen:
+        return self._main
+
+    def get_default_screen(self) -> MainScreen:
+        return self._main
+
+    def on_mount(self) -> None:
+        self.call_after_refresh(self.poll)      # once the main screen's widgets exist
+        self.set_interval(1.0 / self.refresh_hz, self.poll)
+
+    # -- telemetry in ---------------------------------------------------------------------------
+    def poll(self, force: bool = False) -> None:
+        """Read the latest snapshot and hand it to the main screen if anything changed."""
+        snap = self.handle.snapshot()
+        connected = bool(getattr(self.handle, "connected", True))
+        if not force and snap is self._last and connected == self._last_connected:
+            return
+        self._note_changes(snap, connected)
+        self._last, self._last_connected = snap, connected
+        self._main.connected = connected
+        self._main.telemetry = snap
+
+    def _note_changes(self, t: Telemetry, connected: bool) -> None:
+        old = self._last
+        if connected != self._last_connected:
+            self.add_event("controller " + ("reconnected" if connected else "disconnected"), t)
+        if t.frame_index < 0:
+            return
+        if old is None or old.frame_index < 0 or old.state != t.state:
+            prev = "" if old is None or old.frame_index < 0 else f"{old.state.value} -> "
+            self.add_event(f"state {prev}{t.state.value}", t)
+        if t.message and (old is None or old.message != t.message):
+            self.add_event(t.message, t)
+        if old is not None and old.link.connected != t.link.connected:
+            self.add_event("servo link " + ("up" if t.link.connected else
+                                            f"down: {t.link.error or 'no reason given'}"), t)
+        if old is not None and t.link.failsafe and not old.link.failsafe:
+            self.add_event("firmware failsafe latched", t)
+
+    def add_event(self, text: str, t: Telemetry | None = None) -> None:
+        """Append one line to the log (stamped with the controller's clock when known)."""
+        stamp = f"{t.t_s:9.2f} " if t is not None and math.isfinite(t.t_s) and t.frame_index >= 0 \
+            else " " * 10
+        line = stamp + text
+        self.events.append(line)
+        if isinstance(self.screen, LogScreen):
+            self.screen.log_view.write(line)
+
+    # -- commands out ---------------------------------------------------------------------------
+    async def execute(self, cmd: Command) -> CommandResult:
+        """Send one command to the controller, log it, show the result, refresh at once."""
+        what = cmd.kind.value + (f" {cmd.args}" if cmd.args else "")
+        self.add_event(f"> {what}", self._last)
+        try:
+            res = await self.handle.command(cmd)
+        except Exception as exc:  # a controller bug must not take the UI down
+            res = CommandResult(False, f"{type(exc).__name__}: {exc}")
+        verdict = "ok" if res.ok else "refused"
+        text = f"{cmd.kind.value}: {verdict}" + (f" ({res.message})" if res.message else "")
+        self.add_event(f"< {text}", self._last)
+        self._main.notice = text
+        self.poll(force=True)
+        return res
+
+    def on_command_requested(self, message: CommandRequested) -> None:
+        self.run_worker(self.execute(message.command), group="commands")
+
+    # -- navigation -----------------------------------------------------------------------------
+    def action_settings(self) -> None:
+        snap = self.handle.snapshot()
+        self.push_screen(SettingsScreen(snap.gains if snap.frame_index >= 0 else None))
+
+    def action_show_log(self) -> None:
+        self.push_screen(LogScreen())

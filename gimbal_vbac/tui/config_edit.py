@@ -1,0 +1,201 @@
+"""Write gain changes back into a config YAML file, touching only the gain values.
+
+The file is not re-dumped (that would lose comments, order and layout): the YAML node tree
+gives the exact character span of each gain value, and only those spans are replaced (or a key
+is inserted next to its siblings when missing). The edited text is validated by the project's
+config loader before anything is written, and written atomically (temp file in the same
+directory, fsync, os.replace), so a crash leaves either the old or the new file.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from pathlib import Path
+from typing import Any, Mapping
+
+import yaml
+
+from ..config import Config, ConfigError, _UniqueKeyLoader, parse_config
+
+GAIN_KEYS = ("lambda0", "lambda_inf", "slope")
+
+
+class GainEditError(Exception):
+    """The file's layout is one this editor cannot change safely; edit it by hand."""
+
+
+def parse_field(text: str) -> Any:
+    """An input box's text as the value to validate: int, float, or the raw string.
+
+    A string that is not a number is passed on unchanged so the schema's own message
+    ("expected a number in (0, 1000], got 'fast'") reaches the operator.
+    """
+    t = text.strip()
+    for conv in (int, float):
+        try:
+            return conv(t)
+        except ValueError:
+            pass
+    return t
+
+
+def yaml_scalar(value: Any) -> str:
+    """YAML text for one value that reads back as exactly that value."""
+    if isinstance(value, bool) or value is None:
+        return json.dumps(value)
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
+        if not math.isfinite(value):
+            return {math.inf: ".inf", -math.inf: "-.inf"}.get(value, ".nan")
+        s = repr(value)
+        mant, e, exp = s.partition("e")
+        if e:  # PyYAML (YAML 1.1) needs a dot in the mantissa and a signed exponent
+            mant = mant if "." in mant else mant + ".0"
+            exp = exp if exp[:1] in "+-" else "+" + exp
+            s = f"{mant}e{exp}"
+        return s
+    return json.dumps(str(value))
+
+
+def _find(mapping: yaml.MappingNode, key: str):
+    for k, v in mapping.value:
+        if isinstance(k, yaml.ScalarNode) and k.value == key:
+            return k, v
+    return None
+
+
+def _line_end(text: str, index: int) -> int:
+    n = text.find("\n", index)
+    return len(text) if n < 0 else n
+
+
+def _flow_insert_point(text: str, node: yaml.MappingNode) -> int:
+    end = node.end_mark.index - 1           # the closing brace
+    if text[end] != "}":
+        raise GainEditError("unexpected layout of a flow mapping")
+    return end
+
+
+def _flow_entry(node: yaml.MappingNode, key: str, value_text: str) -> str:
+    return f"{', ' if node.value else ''}{key}: {value_text}"
+
+
+def edit_gains_text(text: str, gains: Mapping[str, Any]) -> str:
+    """Return ``text`` with control.gain.<key> set to each value in ``gains``; all else kept."""
+    doc = yaml.compose(text, Loader=_UniqueKeyLoader)
+    if doc is None:
+        raise GainEditError("the file is empty")
+    if not isinstance(doc, yaml.MappingNode):
+        raise GainEditError("the top level is not a mapping")
+    edits: list[tuple[int, int, str]] = []      # (start, end, replacement) on the original text
+    values = {k: yaml_scalar(v) for k, v in gains.items()}
+    flow = "{" + ", ".join(f"{k}: {v}" for k, v in values.items()) + "}"
+
+    control = _find(doc, "control")
+    if control is None:
+        sep = "" if text.endswith("\n") or not text else "\n"
+        return f"{text}{sep}\ncontrol:\n  gain: {flow}\n"
+    ctl = control[1]
+    if not isinstance(ctl, yaml.MappingNode):
+        raise GainEditError("'control' is not a mapping")
+    gain = _find(ctl, "gain")
+    if gain is None:
+        if ctl.flow_style:
+            at = _flow_insert_point(text, ctl)
+            edits.append((at, at, _flow_entry(ctl, "gain", flow)))
+        elif ctl.value:
+            first_key = ctl.value[0][0]
+            at = first_key.start_mark.index
+            edits.append((at, at, f"gain: {flow}\n{' ' * first_key.start_mark.column}"))
+        else:
+            raise GainEditError("'control' is empty")
+    else:
+        node = gain[1]
+        if not isinstance(node, yaml.MappingNode):
+            raise GainEditError("'control.gain' is not a mapping")
+        for key, vtext in values.items():
+            found = _find(node, key)
+            if found is not None:
+                v = found[1]
+                if not isinstance(v, yaml.ScalarNode) or v.style not in (None, "'", '"'):
+                    raise GainEditError(f"'control.gain.{key}' is not a plain value")
+                edits.append((v.start_mark.index, v.end_mark.index, vtext))
+            elif node.flow_style:
+                at = _flow_insert_point(text, node)
+                edits.append((at, at, f"{', ' if node.value else ''}{key}: {vtext}"))
+                node.value.append((yaml.ScalarNode("tag:yaml.org,2002:str", key), None))
+            elif node.value:
+                last_value = node.value[-1][1]
+                at = _line_end(text, last_value.end_mark.index)
+                col = node.value[0][0].start_mark.column
+                edits.append((at, at, f"\n{' ' * col}{key}: {vtext}"))
+            else:
+                raise GainEditError("'control.gain' is empty")
+    out = text
+    # From the end backwards, so earlier spans keep their offsets; inserts at one point keep
+    # their order (the later one is applied first and ends up after the earlier one).
+    order = sorted(range(len(edits)), key=lambda i: (edits[i][0], edits[i][1], i), reverse=True)
+    for i in order:
+        start, end, repl = edits[i]
+        out = out[:start] + repl + out[end:]
+    return out
+
+
+def candidate(path: str | os.PathLike, gains: Mapping[str, Any]) -> tuple[str, Config]:
+    """The edited file text and the config it loads to; ConfigError (the loader's lines) if invalid.
+
+    Blocking (reads the file): call it from a worker thread.
+    """
+    p = Path(path)
+    source = str(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError([f"{source}: cannot read: {exc.strerror or exc}"]) from None
+    try:
+        new_text = edit_gains_text(text, gains)
+        data = yaml.load(new_text, Loader=_UniqueKeyLoader)
+    except (GainEditError, yaml.YAMLError) as exc:
+        raise ConfigError([f"{source}: cannot edit the gains in this file ({exc}); "
+                           f"edit control.gain by hand"]) from None
+    cfg = parse_config(data, source, p.resolve().parent)
+    return new_text, cfg
+
+
+def write_atomic(path: str | os.PathLike, text: str) -> None:
+    """Replace the file's contents atomically, keeping its permission bits."""
+    p = Path(path)
+    mode = p.stat().st_mode & 0o7777 if p.exists() else 0o644
+    fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=f".{p.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, mode)
+        os.replace(tmp, p)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+    try:
+        dfd = os.open(p.parent, os.O_RDONLY)
+        try:
+            os.fsync(dfd)
+        finally:
+            os.close(dfd)
+    except OSError:
+        pass
+
+
+def save_gains(path: str | os.PathLike, gains: Mapping[str, Any]) -> Config:
+    """Validate the change against the whole file and write it atomically. Blocking."""
+    new_text, cfg = candidate(path, gains)
+    write_atomic(path, new_text)
+    return cfg

@@ -1,0 +1,381 @@
+"""Pilot tests of the UI at the touchscreen's 60x20: buttons and keys send the right commands,
+the screen follows the controller, the gains screen validates with the schema and saves
+atomically; plus the out-of-process path (socket client) and the `tui` subcommand."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import dataclasses
+import threading
+from pathlib import Path
+
+import pytest
+import yaml
+
+from fake_controller import FakeController, make_telemetry
+from gimbal_vbac.config import TelemetryConfig, load_config
+from gimbal_vbac.control_socket import ControlClient, ControlServer
+from gimbal_vbac.telemetry import Command, CommandKind, CommandResult, State
+from gimbal_vbac.tui import LoopBridge, add_cli
+from gimbal_vbac.tui.app import GimbalApp
+from gimbal_vbac.tui.config_edit import edit_gains_text, yaml_scalar
+from gimbal_vbac.tui.screens import ConfirmStopScreen, LogScreen, SettingsScreen
+
+REPO = Path(__file__).resolve().parent.parent
+SIZE = (60, 20)
+
+
+def status_text(app: GimbalApp) -> str:
+    return str(app.main_screen.status.render())
+
+
+async def settle(pilot, rounds: int = 30) -> None:
+    """Let workers (and the workers they start) finish, then let the screen update."""
+    app = pilot.app
+    for _ in range(rounds):
+        await app.workers.wait_for_complete()
+        await pilot.pause()
+        if not any(w.is_running for w in app.workers):
+            break
+
+
+@pytest.mark.parametrize("start, selector, kind, shown", [
+    (State.IDLE, "#hold", CommandKind.HOLD, State.HOLD),
+    (State.HOLD, "#hold", CommandKind.RELEASE, State.IDLE),
+    (State.RECOVER, "#hold", CommandKind.RELEASE, State.IDLE),
+    (State.HOLD, "#reacquire", CommandKind.REACQUIRE, State.ACQUIRE),
+    (State.HOLD, "#home", CommandKind.HOME, State.HOME),
+])
+async def test_buttons_send_commands_and_show_the_new_state(start, selector, kind, shown):
+    fake = FakeController(make_telemetry(start))
+    app = GimbalApp(fake)
+    async with app.run_test(size=SIZE) as pilot:
+        await pilot.pause()
+        assert f" {start.value} " in status_text(app)
+        assert await pilot.click(selector)
+        await settle(pilot)
+        assert fake.commands == [Command(kind)]
+        assert f" {shown.value} " in status_text(app)
+        assert str(app.main_screen.hold_button.label) == \
+            ("Release" if shown in (State.HOLD, State.ACQUIRE, State.RECOVER) else "Hold")
+        assert kind.value in str(app.main_screen.query_one("#notice").render())
+
+
+@pytest.mark.parametrize("start, key, kind, shown", [
+    (State.IDLE, "h", CommandKind.HOLD, State.HOLD),
+    (State.HOLD, "h", CommandKind.RELEASE, State.IDLE),
+    (State.HOLD, "r", CommandKind.REACQUIRE, State.ACQUIRE),
+    (State.IDLE, "o", CommandKind.HOME, State.HOME),
+])
+async def test_keys_send_commands_and_show_the_new_state(start, key, kind, shown):
+    fake = FakeController(make_telemetry(start))
+    app = GimbalApp(fake)
+    async with app.run_test(size=SIZE) as pilot:
+        await pilot.pause()                  # the first snapshot is on screen
+        await pilot.press(key)
+        await settle(pilot)
+        assert fake.commands == [Command(kind)]
+        assert f" {shown.value} " in status_text(app)
+
+
+async def test_servo_key_toggles_enable_disable():
+    fake = FakeController(make_telemetry(State.HOLD))      # servos on
+    app = GimbalApp(fake)
+    async with app.run_test(size=SIZE) as pilot:
+        await pilot.pause()
+        await pilot.press("e")
+        await settle(pilot)
+        assert "servos OFF" in str(app.main_screen.query_one("#link").render())
+        await pilot.press("e")
+        await settle(pilot)
+    assert [c.kind for c in fake.commands] == [CommandKind.DISABLE, CommandKind.ENABLE]
+
+
+@pytest.mark.parametrize("how", ["button", "key"])
+async def test_stop_asks_first(how):
+    fake = FakeController(make_telemetry(State.HOLD))
+    app = GimbalApp(fake)
+    async with app.run_test(size=SIZE) as pilot:
+        for answer, sent in (("no", []), ("yes", [Command(CommandKind.STOP)])):
+            if how == "button":
+                await pilot.click("#stop")
+            else:
+                await pilot.press("s")
+            await pilot.pause()
+            assert isinstance(app.screen, ConfirmStopScreen)
+            assert fake.commands == []
+            if how == "button":
+                await pilot.click(f"#confirm-{answer}")
+            else:
+                await pilot.press("y" if answer == "yes" else "escape")
+            await settle(pilot)
+            assert not isinstance(app.screen, ConfirmStopScreen)
+            assert fake.commands == sent
+
+
+async def test_refused_command_is_shown():
+    fake = FakeController(make_telemetry(State.IDLE), result=CommandResult(False, "no features"))
+    app = GimbalApp(fake)
+    async with app.run_test(size=SIZE) as pilot:
+        await pilot.pause()
+        await pilot.press("h")
+        await settle(pilot)
+        assert "hold: refused (no features)" in str(app.main_screen.query_one("#notice").render())
+        assert " IDLE " in status_text(app)
+
+
+async def test_screen_follows_the_controller_without_input():
+    fake = FakeController(make_telemetry(State.HOLD))
+    app = GimbalApp(fake, refresh_hz=50)                   # capped at 10 Hz
+    assert app.refresh_hz == 10
+    async with app.run_test(size=SIZE) as pilot:
+        fake.snap = make_telemetry(State.FAULT, frame_index=600)
+        await pilot.pause(0.3)
+        assert " FAULT " in status_text(app)
+        assert "○ down" in str(app.main_screen.query_one("#link").render())
+
+
+async def test_plot_key_switches_preview_and_plot_on_the_small_screen():
+    app = GimbalApp(FakeController(make_telemetry(State.HOLD)))
+    async with app.run_test(size=SIZE) as pilot:
+        await pilot.pause()
+        preview, plot = app.main_screen.query_one("#preview"), app.main_screen.query_one("#plot")
+        assert preview.display and not plot.display
+        await pilot.press("p")
+        await pilot.pause()
+        assert plot.display and not preview.display
+    app = GimbalApp(FakeController(make_telemetry(State.HOLD)))
+    async with app.run_test(size=(100, 30)) as pilot:   # both on a larger screen
+        await pilot.pause()
+        assert app.main_screen.query_one("#preview").display
+        assert app.main_screen.query_one("#plot").display
+
+
+async def test_log_screen_lists_states_and_commands():
+    fake = FakeController(make_telemetry(State.IDLE))
+    app = GimbalApp(fake)
+    async with app.run_test(size=SIZE) as pilot:
+        await pilot.pause()
+        await pilot.press("h")
+        await settle(pilot)
+        await pilot.press("l")
+        await pilot.pause()
+        assert isinstance(app.screen, LogScreen)
+        text = "\n".join(str(line.text) for line in app.screen.log_view.lines)
+        assert "state IDLE" in text and "> hold" in text and "< hold: ok" in text
+        assert "state IDLE -> HOLD" in text
+        await pilot.press("escape")
+        assert app.screen is app.main_screen
+
+
+async def test_disconnected_controller_is_obvious():
+    class Gone(FakeController):
+        connected = False
+    app = GimbalApp(Gone(make_telemetry(State.HOLD)))
+    async with app.run_test(size=SIZE) as pilot:
+        await pilot.pause()
+        assert "NO CONTROLLER" in status_text(app)
+
+
+# -- gains -------------------------------------------------------------------------------------
+
+CONFIG_TEXT = """\
+# test rig config
+calibration:
+  file: {calib}   # the simulated camera
+
+control:
+  law: proportional      # keep me
+  gain: {{lambda0: 6.0, lambda_inf: 3.0, slope: 40.0}}   # tuned 2026-05
+  depth_m: 2.0
+
+sim:
+  profile: still   # no motion
+"""
+
+
+@pytest.fixture
+def config_file(tmp_path) -> Path:
+    p = tmp_path / "rig.yaml"
+    p.write_text(CONFIG_TEXT.format(calib=REPO / "calib" / "sim_640x480.yaml"))
+    p.chmod(0o640)
+    return p
+
+
+async def open_settings(pilot, values) -> SettingsScreen:
+    await pilot.press("g")
+    await pilot.pause()
+    screen = pilot.app.screen
+    assert isinstance(screen, SettingsScreen)
+    for key, text in values.items():
+        screen.query_one(f"#{key}").value = text
+    return screen
+
+
+@pytest.mark.parametrize("values, message", [
+    ({"lambda0": "-1"}, "control.gain.lambda0: expected a number in (0, 1000], got -1"),
+    ({"lambda0": "fast"}, "control.gain.lambda0: expected a number in (0, 1000], got 'fast'"),
+    ({"slope": "nan"}, "control.gain.slope: expected a finite number in [0, 1e+06], got nan"),
+    ({"lambda0": "2", "lambda_inf": "5"}, "control.gain.lambda_inf: expected a value <= lambda0 = 2, got 5"),
+])
+@pytest.mark.parametrize("with_file", [True, False])
+async def test_settings_reject_bad_gains_with_the_schema_message(config_file, values, message,
+                                                                 with_file):
+    before = config_file.read_text()
+    fake = FakeController(make_telemetry(State.HOLD))
+    app = GimbalApp(fake, config_path=config_file if with_file else None)
+    async with app.run_test(size=SIZE) as pilot:
+        screen = await open_settings(pilot, values)
+        await pilot.click("#apply")
+        await settle(pilot)
+        assert message in screen.status_text
+        if with_file:
+            assert screen.status_text.startswith(f"{config_file}: ")
+    assert fake.commands == []
+    assert config_file.read_text() == before
+
+
+async def test_settings_apply_sends_and_saves_atomically(config_file):
+    before = config_file.read_text()
+    fake = FakeController(make_telemetry(State.HOLD))
+    app = GimbalApp(fake, config_path=config_file)
+    async with app.run_test(size=SIZE) as pilot:
+        screen = await open_settings(pilot, {"lambda0": "7.5", "lambda_inf": "2.5", "slope": "30"})
+        assert screen.query_one("#slope").value == "30"
+        await pilot.press("ctrl+s")
+        await settle(pilot)
+        assert screen.status_text == f"applied and saved to {config_file}"
+        await pilot.press("escape")
+        await pilot.pause()
+        assert " HOLD " in status_text(app)
+    assert fake.commands == [Command(CommandKind.SET_GAINS,
+                                     {"lambda0": 7.5, "lambda_inf": 2.5, "slope": 30.0})]
+    assert fake.snap.gains == (7.5, 2.5, 30.0)
+    after = config_file.read_text()
+    old_lines, new_lines = before.splitlines(), after.splitlines()
+    changed = [(a, b) for a, b in zip(old_lines, new_lines) if a != b]
+    assert len(old_lines) == len(new_lines)
+    assert changed == [("  gain: {lambda0: 6.0, lambda_inf: 3.0, slope: 40.0}   # tuned 2026-05",
+                        "  gain: {lambda0: 7.5, lambda_inf: 2.5, slope: 30.0}   # tuned 2026-05")]
+    cfg = load_config(config_file)
+    assert (cfg.control.gain.lambda0, cfg.control.gain.lambda_inf, cfg.control.gain.slope) == \
+        (7.5, 2.5, 30)
+    assert (config_file.stat().st_mode & 0o777) == 0o640      # permissions kept
+    assert sorted(p.name for p in config_file.parent.iterdir()) == ["rig.yaml"]  # no temp left
+
+
+async def test_settings_do_not_save_what_the_controller_refused(config_file):
+    before = config_file.read_text()
+    fake = FakeController(make_telemetry(State.HOLD), result=CommandResult(False, "busy"))
+    app = GimbalApp(fake, config_path=config_file)
+    async with app.run_test(size=SIZE) as pilot:
+        screen = await open_settings(pilot, {"lambda0": "8"})
+        await pilot.click("#apply")
+        await settle(pilot)
+        assert screen.status_text == "controller refused: busy"
+    assert config_file.read_text() == before
+
+
+async def test_settings_without_a_config_file_apply_only():
+    fake = FakeController(make_telemetry(State.HOLD))
+    app = GimbalApp(fake)
+    async with app.run_test(size=SIZE) as pilot:
+        screen = await open_settings(pilot, {"lambda0": "9"})
+        assert "not saved" in str(screen.query_one("#settings-file").render())
+        await pilot.click("#apply")
+        await settle(pilot)
+        assert screen.status_text == "applied (no config file: not saved)"
+    assert fake.commands[0].args == {"lambda0": 9.0, "lambda_inf": 3.0, "slope": 40.0}
+
+
+@pytest.mark.parametrize("text", [
+    "control:\n  gain:\n    lambda0: 6.0   # a\n    slope: 40  # b\n  depth_m: 2\n",
+    "control:\n  law: mean\n",
+    "control: {law: mean}\n",
+    "camera: {fps: 30}\n",
+    "control:\n  gain: {}\n",
+])
+def test_gain_edit_keeps_the_rest_of_the_file(text):
+    gains = {"lambda0": 7.0, "lambda_inf": 1e-05, "slope": 30}
+    out = edit_gains_text(text, gains)
+    data, before = yaml.safe_load(out), yaml.safe_load(text)
+    assert data["control"]["gain"] == gains
+    ctl = before.get("control", {})
+    assert {k: v for k, v in data["control"].items() if k != "gain"} == \
+        {k: v for k, v in ctl.items() if k != "gain"}
+    assert {k: v for k, v in data.items() if k != "control"} == \
+        {k: v for k, v in before.items() if k != "control"}
+    for comment in ("# a", "# b"):
+        assert (comment in out) == (comment in text)
+
+
+def test_yaml_scalars_read_back_exactly():
+    for v in (6.0, 0.1, 1e-05, 1e20, 3, 123456.789):
+        assert yaml.safe_load(yaml_scalar(v)) == v
+
+
+# -- out of process and in-process runners -----------------------------------------------------
+
+async def test_app_over_the_socket(tmp_path):
+    fake = FakeController(make_telemetry(State.IDLE))
+    async with ControlServer(fake, TelemetryConfig(socket_path=str(tmp_path / "c.sock"))) as srv:
+        client = await ControlClient.connect(srv.path)
+        await client.subscribe(10, preview=True)
+        app = GimbalApp(client)
+        async with app.run_test(size=SIZE) as pilot:
+            await pilot.pause(0.3)
+            assert " IDLE " in status_text(app)
+            await pilot.press("h")
+            await settle(pilot)
+            await pilot.pause(0.3)                  # the next telemetry line shows the change
+            assert fake.commands == [Command(CommandKind.HOLD)]
+            assert " HOLD " in status_text(app)
+            await srv.close()
+            await pilot.pause(0.3)
+            assert "NO CONTROLLER" in status_text(app)
+        await client.close()
+
+
+async def test_loop_bridge_runs_commands_in_the_controller_loop():
+    fake = FakeController(make_telemetry(State.IDLE))
+    loop = asyncio.new_event_loop()
+    thread = threading.Thread(target=loop.run_forever, daemon=True)
+    thread.start()
+    seen = []
+    orig = fake.command
+
+    async def command(cmd):
+        seen.append(asyncio.get_running_loop())
+        return await orig(cmd)
+    fake.command = command
+    try:
+        app = GimbalApp(LoopBridge(fake, loop))
+        async with app.run_test(size=SIZE) as pilot:
+            await pilot.press("h")
+            await settle(pilot)
+            assert " HOLD " in status_text(app)
+        assert seen == [loop]
+    finally:
+        loop.call_soon_threadsafe(loop.stop)
+        thread.join(2)
+        loop.close()
+
+
+def test_tui_subcommand_without_a_controller_exits_1(tmp_path, capsys):
+    parser = argparse.ArgumentParser(prog="gimbal-vbac")
+    add_cli(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(["tui", "--socket", str(tmp_path / "none.sock")])
+    assert args.func(args) == 1
+    err = capsys.readouterr().err
+    assert "no controller running" in err and str(tmp_path / "none.sock") in err
+
+
+def test_tui_subcommand_bad_config_exits_2(tmp_path, capsys):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("control: {gian: 1}\n")
+    parser = argparse.ArgumentParser(prog="gimbal-vbac")
+    add_cli(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(["tui", "--config", str(bad)])
+    assert args.func(args) == 2
+    assert "did you mean 'gain'?" in capsys.readouterr().err
