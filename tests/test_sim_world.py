@@ -267,6 +267,18 @@ def test_realtime_sim_camera_is_a_frame_source():
     assert cam.stats.delivered == 4
 
 
+def test_sim_source_is_registered_with_make_source():
+    sources = pytest.importorskip("gimbal_vbac.sources")
+    src = sources.make_source(sim_cfg())
+    assert isinstance(src, FrameSource) and src.size == (640, 480)
+    src.start()
+    try:
+        f = src.read(timeout_s=1.0)
+    finally:
+        src.stop()
+    assert f is not None and f.image.shape == (480, 640)
+
+
 def test_realtime_sim_camera_faults():
     w = SimWorld(sim_cfg(noise_sigma=0.0), profile="still")
     cam = w.make_realtime_camera(lambda t: HOME)

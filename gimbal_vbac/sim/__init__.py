@@ -174,3 +174,26 @@ class SimWorld:
 
     def make_realtime_camera(self, joint_state: Callable[[float], np.ndarray], **kw) -> SimCamera:
         return SimCamera(self, joint_state, **kw)
+
+
+def _sim_source(cfg: Config) -> SimCamera:
+    """``camera.source: sim`` for sources.make_source: a real-time SimCamera.
+
+    The gimbal holds the home pose until the app attaches the true joint angles:
+    ``source.joint_state = servo_model.q_at`` (a function of the simulation time, s).
+    """
+    from ..frames import SourceError
+    try:
+        world = SimWorld(cfg)
+    except (ValueError, OSError) as exc:  # SceneError, ProfileError, calibration problems
+        raise SourceError(str(exc).splitlines()[0]) from None
+    home = np.radians(cfg.kinematics.home_deg)
+    return world.make_realtime_camera(lambda t_s: home)
+
+
+try:
+    from ..sources import register_source
+except ImportError:  # pragma: no cover - sources.py is part of the package
+    pass
+else:
+    register_source("sim", _sim_source)

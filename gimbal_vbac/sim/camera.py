@@ -433,6 +433,8 @@ class SimCamera:
     ``joint_state(t_sim_s)``, and publishes it ``latency_s`` later with
     ``t_capture_s = t0 + k / fps + latency_s`` on ``clock`` (time.monotonic by default).
     Newest frame only. ``sim_time(t_mono)`` converts a clock reading to simulation time.
+    ``joint_state`` may be replaced while running (e.g. by the app once its simulated
+    servos exist).
     ``unplug()`` / ``replug()`` simulate a vanished device (read() and start() raise
     SourceError while unplugged; frames resume after replug).
     """
@@ -452,6 +454,7 @@ class SimCamera:
         self._unplugged = False
         self._failure: Optional[str] = None
         self._started_once = False
+        self._next_k = 0
         self.t0: Optional[float] = None
 
     @property
@@ -528,7 +531,9 @@ class SimCamera:
 
     def _run(self) -> None:
         T = 1.0 / self.fps
-        k = max(0, math.ceil(self.sim_time(self.clock()) * self.fps - _EPS_T))
+        # First start: frame 0 at t0. After a restart: the next frame due from now on.
+        k = max(self._next_k, math.ceil(self.sim_time(self.clock()) * self.fps - _EPS_T)) \
+            if self._next_k else 0
         pending: deque[tuple[float, Frame]] = deque()  # (publish time on clock, frame)
         while not self._stop.is_set():
             t_expose = self.t0 + k * T
@@ -554,6 +559,7 @@ class SimCamera:
                     self._stats.captured += 1
                     pending.append((t_expose + self.latency_s, Frame(img, t_expose + self.latency_s, k)))
                 k += 1
+                self._next_k = k
                 # Fell behind (slow machine, debugger): skip frames rather than queue them;
                 # they count as dropped (gaps in Frame.index).
                 behind = math.floor((self.clock() - self.t0) * self.fps) - k
