@@ -63,6 +63,7 @@ class MainScreen(Screen):
         super().__init__()
         self._errors: deque[float] = deque(maxlen=ERROR_HISTORY)
         self._last_frame = None
+        self._mounted = False     # watchers may fire before compose; on_mount catches up
 
     # typed access to the widgets
     @property
@@ -84,6 +85,7 @@ class MainScreen(Screen):
                     yield Sparkline([], id="err-spark")
                 yield Static("", id="message")
                 yield Static("", id="notice")
+                yield Static("", id="stages")
             with Horizontal(id="right"):
                 yield PreviewView(id="preview")
                 yield PointsPlot(id="plot")
@@ -95,10 +97,14 @@ class MainScreen(Screen):
         yield Footer()
 
     def on_mount(self) -> None:
-        self.set_class(not self.show_plot, "-show-preview")
+        self._mounted = True
+        self.watch_show_plot(self.show_plot)
+        self.watch_connected(self.connected)
+        self.watch_notice(self.notice)
+        self.watch_telemetry(self.telemetry)
 
     def watch_telemetry(self, t: Telemetry | None) -> None:
-        if t is None:
+        if t is None or not self._mounted:
             return
         for widget in (self.status, self.query_one(JointsPanel), self.query_one(LinkPanel),
                        self.query_one(PreviewView), self.query_one(PointsPlot)):
@@ -110,15 +116,18 @@ class MainScreen(Screen):
         label = self.query_one("#err-label", Label)
         label.update(f"err {t.error_px:.1f}px" if math.isfinite(t.error_px) else "err —")
         self.query_one("#message", Static).update(t.message)
+        self.query_one("#stages", Static).update(_stages_text(t.stage_ms))
         locked = t.state in LOCKED_STATES
         self.hold_button.label = "Release" if locked else "Hold"
         self.hold_button.variant = "warning" if locked else "success"
 
     def watch_connected(self, connected: bool) -> None:
-        self.status.connected = connected
+        if self._mounted:
+            self.status.connected = connected
 
     def watch_notice(self, text: str) -> None:
-        self.query_one("#notice", Static).update(text)
+        if self._mounted:
+            self.query_one("#notice", Static).update(text)
 
     def watch_show_plot(self, show_plot: bool) -> None:
         self.set_class(show_plot, "-show-plot")
@@ -168,6 +177,13 @@ class MainScreen(Screen):
     @on(Button.Pressed, "#stop")
     def _stop(self) -> None:
         self.action_stop()
+
+
+def _stages_text(stage_ms: dict[str, float]) -> str:
+    """Per-stage times, two to a line: 'grab      0.4  track     0.9'."""
+    cells = [f"{k[:8]:<8}{v:5.1f}" for k, v in stage_ms.items() if math.isfinite(v)]
+    rows = ["  ".join(cells[i:i + 2]) for i in range(0, len(cells), 2)]
+    return "\n".join(["stage ms", *rows]) if rows else ""
 
 
 class ConfirmStopScreen(ModalScreen[bool]):

@@ -164,7 +164,7 @@ def _join_cropped(lines: list[Text], width: int) -> Text:
 class PointsPlot(Widget):
     """Tracked (●) versus desired (+) feature positions over the processing image.
 
-    The error is magnified (stated in the title) when it would be smaller than a cell, so its
+    The error is magnified (×N in the title) when it would be smaller than a cell, so its
     direction stays visible; positions of the desired points are to scale.
     """
 
@@ -208,7 +208,7 @@ class PointsPlot(Widget):
             put(p, "+", "bold magenta")
         for p in shown:
             put(p, "●", "bold green")
-        title = f"● tracked + desired" + (f" err×{mag}" if mag > 1 else "")
+        title = "● tracked + desired" + (f" ×{mag}" if mag > 1 else "")
         out.append(title[:w].ljust(w) + "\n", "dim")
         for r in range(gh):
             for c in range(gw):
@@ -228,6 +228,7 @@ class PreviewView(Widget):
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
         self._lines: list[Strip] = []
+        self._lines_size = (0, 0)
         self._styles: dict[tuple, Style] = {}
 
     def watch_telemetry(self) -> None:
@@ -237,8 +238,9 @@ class PreviewView(Widget):
         self._lines = []
 
     def render_line(self, y: int) -> Strip:
-        if not self._lines:
-            self._lines = self._build()
+        size = (self.size.width, self.size.height)
+        if not self._lines or size != self._lines_size:
+            self._lines, self._lines_size = self._build(), size
         return self._lines[y] if y < len(self._lines) else Strip.blank(self.size.width)
 
     def _style(self, top: tuple, bottom: tuple) -> Style:
