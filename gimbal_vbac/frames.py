@@ -18,9 +18,11 @@ class Frame:
     """One captured image.
 
     image: uint8 greyscale, shape (height, width), C-contiguous.
-    t_capture_s: capture time on the source's clock, seconds: time.monotonic() for real
-        sources (taken when the driver handed the frame over, i.e. after exposure and
-        transfer), the virtual clock for the simulator (the time the exposure ended).
+    t_capture_s: delivery time on the source's clock, seconds: time.monotonic() for real
+        sources, taken when the driver handed the frame over, i.e. after exposure and
+        transfer; the virtual clock for the simulator, exposure (mid) time plus
+        ``sim.latency_frames / fps``. The exposure itself happened about
+        ``control.feedforward.camera_latency_s`` before this stamp.
     index: frame counter of the source, starting at 0, counting every captured frame
         (including the ones later dropped), so gaps in ``index`` are drops.
     """
