@@ -1,0 +1,867 @@
+"""asyncio serial link to the gimbal firmware (PROTOCOL.md), over USB CDC, a pty, TCP or sim://.
+
+Layers (as bellows/zigpy): :mod:`gimbal_vbac.protocol` (pure frames) -> :class:`Port` (a
+non-blocking file descriptor opened by :func:`open_port`) -> :class:`SerialLink` (handshake,
+commands with replies, latest-wins setpoint streaming, status polling, heartbeats, reconnect,
+statistics).
+
+The event loop never blocks on the port: the port is opened in an executor thread, its fd is
+non-blocking and watched with ``loop.add_reader`` / ``add_writer``. Setpoints are "latest
+wins": while the previous bytes are still waiting to be written, a new setpoint replaces the
+unsent one instead of queueing behind it (``stats.setpoints_superseded``); sequence numbers
+are assigned when a frame is actually handed to the OS, so replacing one leaves no gap.
+
+Units: joint angles in rad at the API; offsets and pulses in ticks of 0.5 us on the wire
+(``offset_ticks = round(2 * (q_deg - zero_offset_deg) * us_per_deg)``; the direction is
+applied by the firmware); times in seconds of ``time.monotonic()`` (``t_mono``).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import dataclasses
+import errno
+import fcntl
+import logging
+import math
+import os
+import socket
+import struct
+import termios
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Optional
+
+import numpy as np
+
+from . import protocol as P
+from .config import SerialConfig, ServoConfig
+
+__all__ = ["LinkError", "Port", "open_port", "open_sim_port", "SerialLink", "LinkStats", "joint_to_offsets_ticks",
+           "calibration_from_config", "BOOTLOADER_BAUD"]
+
+log = logging.getLogger(__name__)
+
+# ---- timing and sizing constants (where each number comes from) -------------------------------
+
+# Opening a 32U4's CDC port at 1200 baud is the Arduino "touch" that reboots it into the
+# Caterina bootloader (DESIGN.md §5); never do that by accident.
+BOOTLOADER_BAUD = 1200
+# Resend HELLO within the handshake timeout: bytes sent right after the port opens (DTR just
+# asserted, the sketch's loop maybe still starting after a reset) can be lost.
+HELLO_RETRY_S = 0.25
+# Reply wait for a command: a full USB endpoint can block the 32U4's USB_Send for up to
+# 250 ms (PROTOCOL.md §1); twice that, then the command is resent.
+REPLY_TIMEOUT_S = 0.5
+# Resends of an unanswered command (all commands are idempotent; setpoints are never resent).
+COMMAND_RETRIES = 2
+# No frame at all from the firmware for this long (with a PING at least every
+# heartbeat_interval_s when idle and GET_STATUS every status_interval_s): the board reset or
+# hung; the watchdog acts within 250 ms, so 1 s is four times that. Then reconnect.
+RX_SILENCE_MIN_S = 1.0
+# Bytes allowed in the kernel's output queue before setpoints are held back in the link
+# (where a newer one can replace them): about four 14-byte SET_TARGETS frames.
+OUT_HIGH_WATER_BYTES = 64
+# Poll period of the output queue while above the high-water mark.
+OUT_POLL_S = 0.005
+# Most commands waiting to be written; beyond this the port is not draining at all.
+MAX_QUEUED_COMMANDS = 32
+# close(): time allowed for queued bytes to drain before the port is closed.
+CLOSE_FLUSH_S = 0.2
+# Log a rejected setpoint at most this often (NAKs come at frame rate when latched).
+NAK_LOG_INTERVAL_S = 1.0
+
+
+class LinkError(Exception):
+    """A link failure with a one-line, actionable message."""
+
+    def __init__(self, message: str, *, fatal: bool = False):
+        super().__init__(message)
+        self.fatal = fatal            # retrying will not help (e.g. protocol version mismatch)
+
+
+# ---- ports --------------------------------------------------------------------------------------
+
+class Port:
+    """A non-blocking byte stream on a file descriptor: a serial device, pty, socket.
+
+    ``read()`` returns the bytes available (b'' when none) or None when the peer has gone;
+    ``write()`` returns how many bytes the OS took (0 when its buffer is full) and raises
+    OSError when the device has gone. ``sim`` is the in-process firmware for sim://.
+    """
+
+    def __init__(self, name: str, fd: int, closer: Callable[[], None], *, is_tty: bool,
+                 sim=None):
+        self.name = name
+        self.fd = fd
+        self._closer = closer
+        self.is_tty = is_tty
+        self.sim = sim
+        self.closed = False
+        os.set_blocking(fd, False)
+
+    def read(self, n: int = 4096) -> Optional[bytes]:
+        try:
+            data = os.read(self.fd, n)
+        except BlockingIOError:
+            return b""
+        except OSError:
+            return None               # EIO/ENXIO: unplugged, pty master closed
+        return data if data else None  # readable with no data: hangup
+
+    def write(self, data: bytes | memoryview) -> int:
+        try:
+            return os.write(self.fd, data)
+        except BlockingIOError:
+            return 0
+
+    def out_waiting(self) -> int:
+        """Bytes queued in the kernel, not yet sent (0 when the device cannot tell)."""
+        try:
+            buf = fcntl.ioctl(self.fd, termios.TIOCOUTQ, b"\0\0\0\0")
+            return struct.unpack("i", buf)[0]
+        except OSError:
+            return 0
+
+    def close(self) -> None:
+        if not self.closed:
+            self.closed = True
+            try:
+                self._closer()
+            except OSError:
+                pass
+
+
+def open_port(url: str, baud: int = 115200) -> Port:
+    """Open the firmware's port: a device or pty path, ``socket://host:port``, or ``sim://``.
+
+    Devices are opened with pyserial, exclusively (a second process cannot write setpoints)
+    and with DTR asserted (the 32U4's USB CDC sends nothing until it sees DTR). 1200 baud is
+    refused: it resets the 32U4 into its bootloader. ``sim://`` runs a SimulatedFirmware in a
+    thread on the wall clock behind a socketpair. Blocking (socket connect): call it from an
+    executor. Raises LinkError with a one-line reason.
+    """
+    if baud == BOOTLOADER_BAUD:
+        raise LinkError(f"refusing to open {url} at 1200 baud: that resets the ATmega32U4 into "
+                        f"its bootloader (the baud rate is ignored by USB CDC; use e.g. 115200)",
+                        fatal=True)
+    if not isinstance(baud, int) or baud <= 0:
+        raise LinkError(f"bad baud rate {baud!r} for {url}", fatal=True)
+    if url.startswith("sim://"):
+        return _open_sim(url)
+    scheme = url.split("://", 1)[0] if "://" in url else ""
+    if scheme and scheme != "socket":
+        raise LinkError(f"unsupported port URL {url!r}: expected a device path, "
+                        f"socket://host:port or sim://", fatal=True)
+    import serial  # pyserial
+
+    try:
+        ser = serial.serial_for_url(url, baudrate=baud, timeout=0, write_timeout=0,
+                                    exclusive=True, do_not_open=True)
+        ser.dtr = True
+        ser.rts = True
+        ser.open()
+    except (serial.SerialException, ValueError, OSError) as exc:
+        raise LinkError(f"cannot open {url}: {_serial_reason(exc)}") from None
+    fd = ser.fileno()
+    return Port(url, fd, ser.close, is_tty=not scheme)
+
+
+def _serial_reason(exc: Exception) -> str:
+    text = str(exc)
+    if "Could not exclusively lock" in text or "Resource temporarily unavailable" in text:
+        return "in use by another process (opened exclusively)"
+    if getattr(exc, "errno", None) == errno.ENOENT or "No such file" in text:
+        return "no such device (unplugged? check the udev symlink)"
+    if getattr(exc, "errno", None) == errno.EACCES or "Permission denied" in text:
+        return "permission denied (is the user in the 'dialout' group?)"
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
+def _open_sim(url: str) -> Port:
+    if url not in ("sim://", "sim:///"):
+        raise LinkError(f"unsupported sim URL {url!r}: expected 'sim://'", fatal=True)
+    return open_sim_port(name=url)
+
+
+def open_sim_port(firmware=None, name: str = "sim://") -> Port:
+    """A Port to an in-process SimulatedFirmware (a new one by default) served on the wall
+    clock by a thread behind a socketpair -- what ``sim://`` opens."""
+    from .simtarget import SimTargetRunner, SimulatedFirmware
+
+    ours, theirs = socket.socketpair()
+    runner = SimTargetRunner(theirs.fileno(), firmware if firmware is not None
+                             else SimulatedFirmware()).start_thread()
+
+    def closer() -> None:
+        ours.close()
+        runner.stop()
+        theirs.close()
+
+    port = Port(name, ours.fileno(), closer, is_tty=False, sim=runner.firmware)
+    port.sim_runner = runner
+    return port
+
+
+# ---- conversions --------------------------------------------------------------------------------
+
+def joint_to_offsets_ticks(q_rad: np.ndarray, servos: tuple[ServoConfig, ...]) -> tuple[int, int, int]:
+    """SET_TARGETS offsets for joint angles (rad, (3,)): ticks from the centre pulse, before
+    the direction (applied by the firmware); saturated to i16."""
+    q = np.asarray(q_rad, dtype=float).reshape(-1)
+    if q.shape != (len(servos),) or not np.all(np.isfinite(q)):
+        raise ValueError(f"joint targets: expected {len(servos)} finite angles in rad, got {q_rad!r}")
+    out = []
+    for qi, s in zip(q, servos):
+        ticks = round(P.TICKS_PER_US * (math.degrees(qi) - s.zero_offset_deg) * s.us_per_deg)
+        out.append(max(-0x8000, min(0x7FFF, ticks)))
+    return tuple(out)
+
+
+def calibration_from_config(s: ServoConfig) -> P.ServoCalibration:
+    """The firmware calibration (ticks) a servo config asks for."""
+    speed = round(s.max_speed_deg_s * s.us_per_deg * P.TICKS_PER_US)
+    return P.ServoCalibration(round(s.min_pulse_us * P.TICKS_PER_US),
+                              round(s.max_pulse_us * P.TICKS_PER_US),
+                              round(s.center_pulse_us * P.TICKS_PER_US), int(s.direction),
+                              max(1, min(0xFFFF, speed)))
+
+
+def _describe_cal(c: P.ServoCalibration) -> str:
+    return (f"min/centre/max {c.min_ticks}/{c.centre_ticks}/{c.max_ticks} ticks, direction "
+            f"{c.direction:+d}, max_speed {c.max_speed_ticks_s} ticks/s")
+
+
+# ---- statistics ---------------------------------------------------------------------------------
+
+@dataclass
+class LinkStats:
+    """Counters and last values of a link; :meth:`SerialLink.stats` returns a copy."""
+
+    port: str = ""
+    connected: bool = False
+    protocol_version: Optional[int] = None
+    fw_version: Optional[str] = None
+    connects: int = 0                 # successful handshakes (the first one included)
+    disconnects: int = 0              # connections lost (port vanished, silent firmware)
+    last_error: Optional[str] = None
+    frames_sent: int = 0
+    bytes_sent: int = 0
+    frames_received: int = 0
+    bytes_received: int = 0
+    setpoints_sent: int = 0
+    setpoints_superseded: int = 0     # replaced by a newer one before they were written
+    setpoints_not_connected: int = 0  # offered while no link was up
+    naks: dict[int, int] = field(default_factory=dict)   # by NAK code
+    last_nak: Optional[tuple[int, int]] = None          # (rejected type, code)
+    reply_timeouts: int = 0
+    rx_crc_errors: int = 0            # host-side decoder
+    rx_framing_errors: int = 0
+    rx_bad_payloads: int = 0          # CRC fine, but unknown type or wrong length
+    unexpected_frames: int = 0        # replies matching no request
+    pings_sent: int = 0
+    rtt_last_s: Optional[float] = None
+    rtt_min_s: Optional[float] = None
+    rtt_max_s: Optional[float] = None
+    rtt_mean_s: Optional[float] = None   # exponential mean, weight 1/8 (as TCP's SRTT)
+    last_status: Optional[P.Status] = None
+    last_status_t_mono: Optional[float] = None
+    calibration_mismatches: tuple[str, ...] = ()
+
+    def copy(self) -> "LinkStats":
+        return dataclasses.replace(self, naks=dict(self.naks))
+
+
+# ---- the link -----------------------------------------------------------------------------------
+
+@dataclass
+class _Entry:
+    msg: P.Message
+    future: Optional[asyncio.Future] = None
+
+
+class _Connection:
+    """One open port: reader/writer registration, write queue, pending replies."""
+
+    def __init__(self, link: "SerialLink", port: Port):
+        self.link = link
+        self.port = port
+        self.loop = asyncio.get_running_loop()
+        self.decoder = P.FrameDecoder()
+        self.queue: collections.deque[_Entry] = collections.deque()
+        self.setpoint_entry: Optional[_Entry] = None   # the unsent setpoint, if any
+        self.out = b""                                 # frame being written
+        self.pending: dict[int, tuple[int, asyncio.Future, float]] = {}
+        self.lost = asyncio.Event()
+        self.lost_reason = ""
+        self.writer_on = False
+        self.poll_handle: Optional[asyncio.TimerHandle] = None
+        self.t_last_rx = time.monotonic()
+        self.t_last_tx = 0.0
+        self.loop.add_reader(port.fd, self._on_readable)
+
+    # -- writing --
+
+    def enqueue(self, msg: P.Message, want_reply: bool) -> Optional[asyncio.Future]:
+        if self.lost.is_set():
+            raise LinkError(f"link to {self.port.name} is down: {self.lost_reason}")
+        fut = self.loop.create_future() if want_reply else None
+        if isinstance(msg, P.SetTargets):
+            if self.setpoint_entry is not None:
+                self.setpoint_entry.msg = msg          # latest wins, keeps its place
+                self.link._stats.setpoints_superseded += 1
+                return None
+            self.setpoint_entry = _Entry(msg)
+            self.queue.append(self.setpoint_entry)
+        else:
+            if len(self.queue) >= MAX_QUEUED_COMMANDS:
+                raise LinkError(f"{self.port.name}: {len(self.queue)} frames waiting, the port "
+                                f"is not draining")
+            self.queue.append(_Entry(msg, fut))
+        self.flush()
+        return fut
+
+    def flush(self) -> None:
+        if self.lost.is_set():
+            return
+        st = self.link._stats
+        try:
+            while True:
+                fresh = None
+                if not self.out:
+                    if not self.queue:
+                        break
+                    if self.port.out_waiting() > OUT_HIGH_WATER_BYTES:
+                        self._poll_later()
+                        break
+                    entry = self.queue[0]
+                    if entry.future is not None and entry.future.done():
+                        self.queue.popleft()             # timed out / cancelled while queued
+                        continue
+                    seq = self.link._seq
+                    self.out = P.encode_frame(entry.msg, seq)
+                    fresh = (entry, seq)
+                n = self.port.write(self.out)
+                if fresh is not None:
+                    if n == 0:
+                        # Nothing of it went out: leave it queued (a newer setpoint may still
+                        # replace it) and keep its sequence number unused.
+                        self.out = b""
+                        self._want_writable(True)
+                        return
+                    entry, seq = fresh
+                    self.queue.popleft()
+                    self.link._next_seq()
+                    st.frames_sent += 1
+                    if entry is self.setpoint_entry:
+                        self.setpoint_entry = None
+                        st.setpoints_sent += 1
+                    if entry.future is not None:
+                        old = self.pending.pop(seq, None)
+                        if old is not None and not old[1].done():
+                            old[1].set_exception(LinkError("sequence number reused"))
+                        self.pending[seq] = (entry.msg.TYPE, entry.future, time.monotonic())
+                st.bytes_sent += n
+                self.t_last_tx = time.monotonic()
+                self.out = self.out[n:]
+                if self.out:
+                    self._want_writable(True)
+                    return
+            self._want_writable(False)
+        except OSError as exc:
+            self.mark_lost(f"write failed: {exc.strerror or exc}")
+
+    def _want_writable(self, on: bool) -> None:
+        if on and not self.writer_on:
+            self.loop.add_writer(self.port.fd, self.flush)
+        elif not on and self.writer_on:
+            self.loop.remove_writer(self.port.fd)
+        self.writer_on = on
+
+    def _poll_later(self) -> None:
+        if self.poll_handle is None or self.poll_handle.cancelled():
+            def again():
+                self.poll_handle = None
+                self.flush()
+            self.poll_handle = self.loop.call_later(OUT_POLL_S, again)
+
+    # -- reading --
+
+    def _on_readable(self) -> None:
+        data = self.port.read()
+        if data is None:
+            self.mark_lost("the port vanished (unplugged, or the peer closed it)")
+            return
+        if not data:
+            return
+        st = self.link._stats
+        st.bytes_received += len(data)
+        self.t_last_rx = time.monotonic()
+        for item in self.decoder.feed(data):
+            if isinstance(item, P.FrameError):
+                if item.kind == "crc":
+                    st.rx_crc_errors += 1
+                else:
+                    st.rx_framing_errors += 1
+                log.debug("%s: discarded a frame: %s", self.port.name, item.reason)
+                continue
+            st.frames_received += 1
+            try:
+                msg = P.decode_message(item)
+            except P.ProtocolError as exc:
+                st.rx_bad_payloads += 1
+                log.warning("%s: %s", self.port.name, exc)
+                continue
+            self.link._on_message(self, item.seq, msg)
+
+    # -- teardown --
+
+    def mark_lost(self, reason: str) -> None:
+        if self.lost.is_set():
+            return
+        self.lost_reason = reason
+        self.lost.set()
+        self.detach()
+        for _, fut, _ in self.pending.values():
+            if not fut.done():
+                fut.set_exception(LinkError(f"link to {self.port.name} lost: {reason}"))
+        self.pending.clear()
+        for e in self.queue:
+            if e.future is not None and not e.future.done():
+                e.future.set_exception(LinkError(f"link to {self.port.name} lost: {reason}"))
+        self.queue.clear()
+        self.setpoint_entry = None
+
+    def detach(self) -> None:
+        try:
+            self.loop.remove_reader(self.port.fd)
+            if self.writer_on:
+                self.loop.remove_writer(self.port.fd)
+        except (ValueError, OSError):
+            pass
+        self.writer_on = False
+        if self.poll_handle is not None:
+            self.poll_handle.cancel()
+        self.port.close()
+
+
+_REPLY_FOR = {P.Hello.TYPE: P.HelloReply, P.GetStatus.TYPE: P.Status, P.Ping.TYPE: P.Pong}
+
+
+class SerialLink:
+    """The host end of the firmware link, configured by ``serial`` and ``servos``.
+
+    ::
+
+        link = SerialLink(cfg.serial, cfg.servos)
+        hello = await link.connect()         # LinkError on timeout / version mismatch
+        await link.enable()
+        link.send_joint_targets(q_rad)       # at frame rate; never blocks, latest wins
+        link.stats()                         # LinkStats copy
+        await link.close()
+
+    After a successful connect, the link polls STATUS, sends heartbeats when idle and reopens
+    the port with back-off when it vanishes. Commands raise LinkError when the firmware
+    refuses (NAK, with its reason) or does not answer.
+    """
+
+    def __init__(self, serial: SerialConfig, servos: tuple[ServoConfig, ...], *,
+                 opener: Callable[[str, int], Port] = open_port,
+                 reply_timeout_s: float = REPLY_TIMEOUT_S):
+        if len(servos) != P.SERVO_COUNT:
+            raise ValueError(f"expected {P.SERVO_COUNT} servo configs, got {len(servos)}")
+        self.cfg = serial
+        self.servos = tuple(servos)
+        self._opener = opener
+        self.reply_timeout_s = reply_timeout_s
+        self._seq = 0
+        self._conn: Optional[_Connection] = None
+        self._stats = LinkStats(port=serial.port)
+        self._hello: Optional[P.HelloReply] = None
+        self._tasks: list[asyncio.Task] = []
+        self._closing = False
+        self._connected_evt: Optional[asyncio.Event] = None
+        self._ping_sent: dict[bytes, float] = {}
+        self._ping_counter = 0
+        self._t_nak_log = -math.inf
+        self.fatal_error: Optional[LinkError] = None
+
+    # ---- public state ----
+
+    @property
+    def connected(self) -> bool:
+        return self._conn is not None and not self._conn.lost.is_set()
+
+    @property
+    def hello(self) -> Optional[P.HelloReply]:
+        """The firmware's last HELLO_REPLY (versions, flags, calibration in force)."""
+        return self._hello
+
+    @property
+    def last_status(self) -> Optional[P.Status]:
+        return self._stats.last_status
+
+    @property
+    def sim_firmware(self):
+        """The in-process SimulatedFirmware behind sim://, else None."""
+        return self._conn.port.sim if self._conn is not None else None
+
+    def stats(self) -> LinkStats:
+        return self._stats.copy()
+
+    async def wait_connected(self, timeout_s: Optional[float] = None) -> None:
+        if self._connected_evt is None:
+            raise LinkError("link not started: call connect() first")
+        await asyncio.wait_for(self._connected_evt.wait(), timeout_s)
+
+    # ---- lifecycle ----
+
+    async def connect(self) -> P.HelloReply:
+        """Open the port, handshake, push the failsafe settings, check the calibration; then
+        keep the link up (status, heartbeats, reconnect) until :meth:`close`."""
+        if self._tasks:
+            raise LinkError("already connected")
+        self._closing = False
+        self._connected_evt = asyncio.Event()
+        hello = await self._open_and_setup()
+        self._tasks = [asyncio.get_running_loop().create_task(self._supervise(),
+                                                              name="serial-link")]
+        return hello
+
+    async def close(self) -> None:
+        """Stop the background tasks, drain queued bytes briefly, close the port."""
+        self._closing = True
+        for t in self._tasks:
+            t.cancel()
+        for t in self._tasks:
+            try:
+                await t
+            except (asyncio.CancelledError, Exception):
+                pass
+        self._tasks = []
+        conn, self._conn = self._conn, None
+        if conn is not None and not conn.lost.is_set():
+            deadline = time.monotonic() + CLOSE_FLUSH_S
+            while (conn.out or conn.queue) and time.monotonic() < deadline:
+                await asyncio.sleep(OUT_POLL_S)
+            conn.mark_lost("closed")
+        self._stats.connected = False
+        if self._connected_evt is not None:
+            self._connected_evt.clear()
+
+    async def __aenter__(self) -> "SerialLink":
+        await self.connect()
+        return self
+
+    async def __aexit__(self, *exc) -> None:
+        await self.close()
+
+    # ---- commands ----
+
+    async def enable(self) -> None:
+        """Start the pulses from the last commanded pulse (nothing moves until a setpoint)."""
+        await self._command(P.Enable())
+
+    async def disable(self) -> None:
+        """Stop the pulses (servos go limp)."""
+        await self._command(P.Disable())
+
+    async def home(self) -> None:
+        """Slew to the centre pulses."""
+        await self._command(P.Home())
+
+    async def clear_failsafe(self) -> None:
+        """Leave a latched failsafe; the next setpoint is approached from the current pulses."""
+        await self._command(P.ClearFailsafe())
+
+    async def save_calibration(self) -> None:
+        """Store the calibration and failsafe settings in force in the firmware's EEPROM."""
+        await self._command(P.SaveCalibration())
+
+    async def set_calibration(self, servo: int, cal: P.ServoCalibration) -> None:
+        await self._command(P.SetCalibration(servo, cal))
+
+    async def get_status(self) -> P.Status:
+        return await self._command(P.GetStatus())
+
+    async def ping(self, data: bytes = b"") -> float:
+        """Round-trip time in seconds of one PING."""
+        t0 = time.monotonic()
+        await self._command(P.Ping(data))
+        rtt = time.monotonic() - t0
+        self._record_rtt(rtt)
+        return rtt
+
+    def send_joint_targets(self, q_rad, max_step_ticks: Optional[int] = None) -> bool:
+        """Stream a setpoint (joint angles in rad, (3,)). Returns False when no link is up.
+        Never blocks; an unsent older setpoint is replaced (latest wins)."""
+        return self.send_offsets(joint_to_offsets_ticks(q_rad, self.servos), max_step_ticks)
+
+    def send_offsets(self, offsets_ticks, max_step_ticks: Optional[int] = None) -> bool:
+        """Stream a setpoint as raw offsets (ticks from the centre, before direction)."""
+        msg = P.SetTargets(tuple(int(o) for o in offsets_ticks), max_step_ticks)
+        if not self.connected:
+            self._stats.setpoints_not_connected += 1
+            return False
+        try:
+            self._conn.enqueue(msg, want_reply=False)
+        except LinkError:
+            self._stats.setpoints_not_connected += 1
+            return False
+        return True
+
+    # ---- internals ----
+
+    def _next_seq(self) -> int:
+        s = self._seq
+        self._seq = (s + 1) % 256
+        return s
+
+    async def _request(self, conn: _Connection, msg: P.Message, timeout_s: float) -> P.Message:
+        fut = conn.enqueue(msg, want_reply=True)
+        try:
+            return await asyncio.wait_for(asyncio.shield(fut), timeout_s)
+        except asyncio.TimeoutError:
+            self._stats.reply_timeouts += 1
+            if not fut.done():
+                fut.cancel()
+            raise
+        finally:
+            for seq, (_, f, _) in list(conn.pending.items()):
+                if f is fut:
+                    del conn.pending[seq]
+
+    async def _command(self, msg: P.Message, conn: Optional[_Connection] = None) -> P.Message:
+        conn = conn or self._conn
+        if conn is None or conn.lost.is_set():
+            reason = f": {self._stats.last_error}" if self._stats.last_error else ""
+            raise LinkError(f"not connected to {self.cfg.port}{reason}")
+        for attempt in range(COMMAND_RETRIES + 1):
+            try:
+                reply = await self._request(conn, msg, self.reply_timeout_s)
+            except asyncio.TimeoutError:
+                if attempt < COMMAND_RETRIES:
+                    log.info("%s: no reply to %s within %.1f s, resending", conn.port.name,
+                             msg.NAME, self.reply_timeout_s)
+                    continue
+                raise LinkError(f"no reply to {msg.NAME} from {conn.port.name} within "
+                                f"{self.reply_timeout_s:.1f} s ({COMMAND_RETRIES + 1} tries)") \
+                    from None
+            if isinstance(reply, P.Nak):
+                raise LinkError(f"firmware rejected {msg.NAME}: {reply.reason}"
+                                + (" (disabled or failsafe latched)"
+                                   if reply.code == P.NakCode.STATE else ""))
+            return reply
+        raise AssertionError("unreachable")
+
+    def _on_message(self, conn: _Connection, seq: int, msg: P.Message) -> None:
+        st = self._stats
+        if isinstance(msg, P.Status):
+            st.last_status, st.last_status_t_mono = msg, time.monotonic()
+        if isinstance(msg, P.Nak):
+            st.naks[msg.code] = st.naks.get(msg.code, 0) + 1
+            st.last_nak = (msg.rejected_type, msg.code)
+        if isinstance(msg, P.Pong):
+            t0 = self._ping_sent.pop(msg.data, None)
+            if t0 is not None:
+                self._record_rtt(time.monotonic() - t0)
+        entry = conn.pending.get(seq)
+        if entry is not None:
+            req_type, fut, _ = entry
+            if self._answers(req_type, msg):
+                del conn.pending[seq]
+                if not fut.done():
+                    fut.set_result(msg)
+                return
+        if isinstance(msg, P.Nak) and msg.rejected_type == P.SetTargets.TYPE:
+            now = time.monotonic()
+            if now - self._t_nak_log >= NAK_LOG_INTERVAL_S:
+                self._t_nak_log = now
+                log.warning("%s: setpoint rejected: %s%s", conn.port.name, msg.reason,
+                            " (disabled or failsafe latched)" if msg.code == P.NakCode.STATE
+                            else "")
+            return
+        if not isinstance(msg, P.Status):
+            st.unexpected_frames += 1
+            log.debug("%s: unexpected %s (seq %d)", conn.port.name, msg.NAME, seq)
+
+    @staticmethod
+    def _answers(req_type: int, msg: P.Message) -> bool:
+        if isinstance(msg, P.Nak):
+            return msg.rejected_type == req_type
+        if isinstance(msg, P.Ack):
+            return msg.acked_type == req_type
+        cls = _REPLY_FOR.get(req_type)
+        return cls is not None and isinstance(msg, cls)
+
+    def _record_rtt(self, rtt: float) -> None:
+        st = self._stats
+        st.rtt_last_s = rtt
+        st.rtt_min_s = rtt if st.rtt_min_s is None else min(st.rtt_min_s, rtt)
+        st.rtt_max_s = rtt if st.rtt_max_s is None else max(st.rtt_max_s, rtt)
+        st.rtt_mean_s = rtt if st.rtt_mean_s is None else st.rtt_mean_s + (rtt - st.rtt_mean_s) / 8
+
+    async def _open_and_setup(self) -> P.HelloReply:
+        url, timeout = self.cfg.port, self.cfg.handshake_timeout_s
+        loop = asyncio.get_running_loop()
+        opening = loop.run_in_executor(None, self._opener, url, self.cfg.baud)
+        try:
+            port = await asyncio.shield(opening)
+        except asyncio.CancelledError:
+            # close() while the executor is still opening: close the port when it is open.
+            opening.add_done_callback(lambda f: f.cancelled() or f.exception() or f.result().close())
+            raise
+        except LinkError as exc:
+            self._stats.last_error = str(exc)
+            raise
+        conn = _Connection(self, port)
+        try:
+            hello = await self._handshake(conn, timeout)
+            await self._setup(conn, hello)
+        except BaseException as exc:
+            conn.mark_lost("handshake failed")
+            if isinstance(exc, LinkError):
+                self._stats.last_error = str(exc)
+            raise
+        self._conn = conn
+        self._hello = hello
+        st = self._stats
+        st.connected = True
+        st.connects += 1
+        st.protocol_version, st.fw_version = hello.protocol_version, hello.fw_version_str
+        st.last_error = None
+        self._connected_evt.set()
+        log.info("%s: firmware %s, protocol %d%s%s", url, hello.fw_version_str,
+                 hello.protocol_version, ", failsafe latched" if hello.failsafe else "",
+                 ", enabled" if hello.enabled else "")
+        return hello
+
+    async def _handshake(self, conn: _Connection, timeout_s: float) -> P.HelloReply:
+        deadline = time.monotonic() + timeout_s
+        # A leading 0x00 ends any partial frame left in the firmware's buffer (PROTOCOL.md §1).
+        conn.port.write(b"\x00")
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                break
+            try:
+                reply = await self._request(conn, P.Hello(P.PROTOCOL_VERSION),
+                                            min(HELLO_RETRY_S, left))
+            except asyncio.TimeoutError:
+                if conn.lost.is_set():
+                    break
+                continue
+            except LinkError:
+                break
+            if isinstance(reply, P.Nak):
+                raise LinkError(f"{conn.port.name}: firmware rejected HELLO: {reply.reason}")
+            if reply.protocol_version != P.PROTOCOL_VERSION:
+                raise LinkError(f"{conn.port.name}: firmware speaks protocol "
+                                f"{reply.protocol_version}, host speaks {P.PROTOCOL_VERSION} "
+                                f"(firmware {reply.fw_version_str}); flash the matching "
+                                f"firmware (firmware/arduino)", fatal=True)
+            if reply.servo_count != P.SERVO_COUNT:
+                raise LinkError(f"{conn.port.name}: firmware drives {reply.servo_count} servos, "
+                                f"expected {P.SERVO_COUNT}", fatal=True)
+            return reply
+        if conn.lost.is_set():
+            raise LinkError(f"{conn.port.name}: {conn.lost_reason} during the handshake")
+        heard = conn.decoder.bytes_in
+        detail = (f" (received {heard} bytes but no valid frame: wrong device?)" if heard
+                  else "")
+        # The 1.0 formatting keeps "2.0 s" for the default; the message is one line.
+        raise LinkError(f"no HELLO_REPLY from {conn.port.name} within {timeout_s:.1f} s — is "
+                        f"the gimbal firmware flashed?{detail}")
+
+    async def _setup(self, conn: _Connection, hello: P.HelloReply) -> None:
+        action = P.FailsafeAction.BY_NAME[self.cfg.failsafe_action]
+        await self._command(P.SetFailsafe(self.cfg.host_timeout_ms, action), conn)
+        mismatches = []
+        for i, (s, fw_cal) in enumerate(zip(self.servos, hello.calibrations)):
+            want = calibration_from_config(s)
+            if fw_cal == want:
+                continue
+            line = (f"servo {i} ({s.name}): firmware has {_describe_cal(fw_cal)}; config asks "
+                    f"{_describe_cal(want)}")
+            mismatches.append(line)
+            log.warning("%s: calibration mismatch, sending the config's: %s", conn.port.name,
+                        line)
+            problems = want.problems()
+            if problems:
+                raise LinkError(f"servos[{i}] ({s.name}): calibration the firmware cannot take: "
+                                f"{'; '.join(problems)}", fatal=True)
+            await self._command(P.SetCalibration(i, want), conn)
+        self._stats.calibration_mismatches = tuple(mismatches)
+
+    async def _supervise(self) -> None:
+        """Status polls and heartbeats while up; reconnect with back-off when the link drops."""
+        backoff = self.cfg.reconnect_backoff_min_s
+        while not self._closing:
+            conn = self._conn
+            if conn is not None and not conn.lost.is_set():
+                await self._keep_alive(conn)
+                if self._closing:
+                    return
+                self._stats.connected = False
+                self._stats.disconnects += 1
+                self._stats.last_error = conn.lost_reason
+                self._connected_evt.clear()
+                log.warning("%s: link lost: %s; reconnecting", conn.port.name, conn.lost_reason)
+                backoff = self.cfg.reconnect_backoff_min_s
+            await asyncio.sleep(backoff)
+            try:
+                await self._open_and_setup()
+            except LinkError as exc:
+                if exc.fatal:
+                    self.fatal_error = exc
+                    log.error("%s", exc)
+                    return
+                log.info("reconnect to %s failed: %s (next try in %.1f s)", self.cfg.port, exc,
+                         min(backoff * 2, self.cfg.reconnect_backoff_max_s))
+                backoff = min(backoff * 2, self.cfg.reconnect_backoff_max_s)
+
+    async def _keep_alive(self, conn: _Connection) -> None:
+        cfg = self.cfg
+        silence_limit = max(RX_SILENCE_MIN_S, 2.5 * cfg.status_interval_s,
+                            4 * cfg.heartbeat_interval_s)
+        t_status = -math.inf
+        while not conn.lost.is_set():
+            now = time.monotonic()
+            if now - conn.t_last_rx > silence_limit:
+                conn.mark_lost(f"no frame from the firmware for {silence_limit:.1f} s")
+                break
+            try:
+                if now - t_status >= cfg.status_interval_s:
+                    t_status = now
+                    self._fire(conn, P.GetStatus())
+                if now - conn.t_last_tx >= cfg.heartbeat_interval_s:
+                    self._ping_counter = (self._ping_counter + 1) & 0xFFFFFFFF
+                    data = struct.pack("<I", self._ping_counter)
+                    self._ping_sent = {k: v for k, v in self._ping_sent.items()
+                                       if now - v < 10 * REPLY_TIMEOUT_S}
+                    self._ping_sent[data] = now
+                    self._stats.pings_sent += 1
+                    self._fire(conn, P.Ping(data))
+            except LinkError:
+                pass
+            wake = min(t_status + cfg.status_interval_s, conn.t_last_tx + cfg.heartbeat_interval_s)
+            try:
+                await asyncio.wait_for(conn.lost.wait(), max(0.001, wake - time.monotonic()))
+            except asyncio.TimeoutError:
+                pass
+
+    def _fire(self, conn: _Connection, msg: P.Message) -> None:
+        """Send a request whose reply is handled by _on_message; count a missing reply."""
+        fut = conn.enqueue(msg, want_reply=True)
+        loop = asyncio.get_running_loop()
+
+        def expire() -> None:
+            if not fut.done():
+                self._stats.reply_timeouts += 1
+                fut.cancel()
+                for seq, (_, f, _) in list(conn.pending.items()):
+                    if f is fut:
+                        del conn.pending[seq]
+        handle = loop.call_later(self.reply_timeout_s, expire)
+        fut.add_done_callback(lambda f: (handle.cancel(), f.cancelled() or f.exception()))

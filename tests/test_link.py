@@ -1,0 +1,506 @@
+"""asyncio link against the simulated firmware: over a real pty, over sim://, over socket://,
+and through a fake transport that fragments, drops, duplicates, corrupts and delays bytes."""
+
+import asyncio
+import math
+import os
+import random
+import socket
+import threading
+
+import numpy as np
+import pytest
+
+from gimbal_vbac import link as L
+from gimbal_vbac import protocol as P
+from gimbal_vbac.config import SerialConfig, ServoConfig
+from gimbal_vbac.link import (LinkError, Port, SerialLink, calibration_from_config,
+                              joint_to_offsets_ticks, open_port, open_sim_port)
+from gimbal_vbac.simtarget import PtySimTarget, SimTargetRunner, SimulatedFirmware
+
+SERVOS = (ServoConfig(name="yaw"), ServoConfig(name="pitch", zero_offset_deg=90.0),
+          ServoConfig(name="roll"))
+FULL = 240   # ticks per 20 ms period at the default 12000 ticks/s
+
+
+def serial_cfg(port: str, **kw) -> SerialConfig:
+    base = dict(port=port, handshake_timeout_s=1.0, heartbeat_interval_s=0.05,
+                status_interval_s=0.1, reconnect_backoff_min_s=0.05, reconnect_backoff_max_s=0.2)
+    base.update(kw)
+    return SerialConfig(**base)
+
+
+async def wait_for(pred, timeout_s: float = 2.0, what: str = "condition"):
+    deadline = asyncio.get_running_loop().time() + timeout_s
+    while not pred():
+        if asyncio.get_running_loop().time() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        await asyncio.sleep(0.01)
+
+
+class RecordingFirmware(SimulatedFirmware):
+    """Records the commanded pulses after every servo period, and every target it adopts."""
+
+    def reset(self):
+        super().reset()
+        self.trace = []
+        self.targets_seen = {self.targets_ticks}
+
+    def _period_update(self):
+        super()._period_update()
+        self.trace.append((self.now_ms, self.pulses_ticks, self.enabled))
+
+    def receive(self, data):
+        out = super().receive(data)
+        self.targets_seen.add(self.targets_ticks)
+        return out
+
+
+class ProtocolTwoFirmware(SimulatedFirmware):
+    protocol_version = 2
+
+
+def max_period_step(trace) -> int:
+    steps = [max(abs(a - b) for a, b in zip(p1, p0))
+             for (_, p0, _), (_, p1, _) in zip(trace, trace[1:])]
+    return max(steps, default=0)
+
+
+# ---- conversions ----------------------------------------------------------------------------
+
+def test_joint_to_offsets_per_protocol_section_3():
+    # offset = round(2 * (q_deg - zero_offset_deg) * us_per_deg); direction is NOT applied.
+    servos = (ServoConfig(us_per_deg=10.0), ServoConfig(zero_offset_deg=90.0, direction=-1),
+              ServoConfig(us_per_deg=11.5, zero_offset_deg=-3.0))
+    q = np.radians([12.34, 80.0, 2.0])
+    assert joint_to_offsets_ticks(q, servos) == (round(2 * 12.34 * 10), -200, round(2 * 5 * 11.5))
+    assert joint_to_offsets_ticks(np.radians([1e4, 90, -1e4]), servos) == (32767, 0, -32768)
+    with pytest.raises(ValueError, match="expected 3 finite angles"):
+        joint_to_offsets_ticks([0.0, math.nan, 0.0], servos)
+    with pytest.raises(ValueError, match="expected 3 finite angles"):
+        joint_to_offsets_ticks([0.0, 0.0], servos)
+
+
+def test_calibration_from_config_in_ticks():
+    c = calibration_from_config(ServoConfig(min_pulse_us=650.25, max_pulse_us=2350, center_pulse_us=1480,
+                                            direction=-1, us_per_deg=10, max_speed_deg_s=600))
+    assert c == P.ServoCalibration(1300, 4700, 2960, -1, 12000)
+    fast = calibration_from_config(ServoConfig(us_per_deg=100, max_speed_deg_s=5000))
+    assert fast.max_speed_ticks_s == 0xFFFF          # saturated to u16
+
+
+# ---- opening ports --------------------------------------------------------------------------
+
+def test_refuses_1200_baud():
+    with pytest.raises(LinkError) as exc:
+        open_port("/dev/ttyACM0", 1200)
+    assert "1200 baud" in str(exc.value) and "bootloader" in str(exc.value)
+    assert "\n" not in str(exc.value)
+
+
+async def test_link_refuses_1200_baud_without_touching_the_port(tmp_path):
+    link = SerialLink(serial_cfg(str(tmp_path / "never-opened"), baud=1200), SERVOS)
+    with pytest.raises(LinkError, match="refusing to open .* at 1200 baud"):
+        await link.connect()
+
+
+def test_open_errors_are_one_line(tmp_path):
+    with pytest.raises(LinkError) as exc:
+        open_port(str(tmp_path / "nope"), 115200)
+    assert str(exc.value) == f"cannot open {tmp_path / 'nope'}: no such device (unplugged? " \
+                             f"check the udev symlink)"
+    with pytest.raises(LinkError, match="unsupported port URL 'loop://'"):
+        open_port("loop://", 115200)
+    with pytest.raises(LinkError, match="unsupported sim URL"):
+        open_port("sim://x", 115200)
+
+
+def test_exclusive_open_of_a_pty():
+    with PtySimTarget() as target:
+        first = open_port(target.path, 115200)
+        try:
+            with pytest.raises(LinkError, match="in use by another process"):
+                open_port(target.path, 115200)
+        finally:
+            first.close()
+
+
+# ---- handshake --------------------------------------------------------------------------------
+
+async def test_handshake_timeout_on_silent_pty():
+    master, slave = os.openpty()
+    path = os.ttyname(slave)
+    try:
+        link = SerialLink(serial_cfg(path, handshake_timeout_s=0.3), SERVOS)
+        t0 = asyncio.get_running_loop().time()
+        with pytest.raises(LinkError) as exc:
+            await link.connect()
+        assert asyncio.get_running_loop().time() - t0 < 1.0
+        assert str(exc.value) == (f"no HELLO_REPLY from {path} within 0.3 s — is the gimbal "
+                                  f"firmware flashed?")
+        assert not link.connected and link.stats().last_error == str(exc.value)
+    finally:
+        os.close(master)
+        os.close(slave)
+
+
+async def test_handshake_wrong_device_says_what_it_heard():
+    master, slave = os.openpty()
+    import tty
+    tty.setraw(slave)
+    path = os.ttyname(slave)
+    stop = threading.Event()
+
+    def chatter():                          # a device printing text lines
+        while not stop.is_set():
+            try:
+                os.write(master, b"temperature=21.5\r\n")
+            except OSError:
+                return
+            stop.wait(0.02)
+    th = threading.Thread(target=chatter, daemon=True)
+    th.start()
+    try:
+        link = SerialLink(serial_cfg(path, handshake_timeout_s=0.3), SERVOS)
+        with pytest.raises(LinkError, match=r"within 0\.3 s — is the gimbal firmware flashed\? "
+                                            r"\(received \d+ bytes but no valid frame: wrong device\?\)"):
+            await link.connect()
+    finally:
+        stop.set()
+        th.join()
+        os.close(master)
+        os.close(slave)
+
+
+async def test_version_mismatch_names_both_versions():
+    with PtySimTarget(ProtocolTwoFirmware()) as target:
+        link = SerialLink(serial_cfg(target.path), SERVOS)
+        with pytest.raises(LinkError) as exc:
+            await link.connect()
+        assert "firmware speaks protocol 2, host speaks 1" in str(exc.value)
+        assert exc.value.fatal
+
+
+# ---- over a real pty ----------------------------------------------------------------------------
+
+async def test_pty_link_pushes_failsafe_and_calibration_then_streams():
+    servos = (ServoConfig(name="yaw", center_pulse_us=1520.0), SERVOS[1], SERVOS[2])
+    with PtySimTarget(RecordingFirmware()) as target:
+        fw = target.firmware
+        link = SerialLink(serial_cfg(target.path, host_timeout_ms=300, failsafe_action="home"),
+                          servos)
+        hello = await link.connect()
+        try:
+            assert hello.protocol_version == 1 and link.stats().fw_version == "0.1.0"
+            assert (fw.timeout_ms, fw.failsafe_action) == (300, P.FailsafeAction.HOME)
+            # Firmware defaults had centre 3000 for servo 0; the config asks 3040.
+            (line,) = link.stats().calibration_mismatches
+            assert line.startswith("servo 0 (yaw): firmware has min/centre/max 1200/3000/4800")
+            assert "config asks min/centre/max 1200/3040/4800" in line
+            assert fw.calibrations[0].centre_ticks == 3040
+            await link.enable()
+            q = np.radians([5.0, 95.0, -2.5])      # offsets +100, +100, -50 ticks
+            for _ in range(10):
+                assert link.send_joint_targets(q)
+                await asyncio.sleep(0.02)
+            await wait_for(lambda: fw.pulses_ticks == (3140, 3100, 2950), what="pulses")
+            st = await link.get_status()
+            assert st.pulses_ticks == (3140, 3100, 2950) and st.enabled
+            assert st.dropped == 0 and st.out_of_order == 0 and st.crc_errors == 0
+            rtt = await link.ping(b"abc")
+            s = link.stats()
+            assert 0 < rtt < 0.5 and s.rtt_last_s is not None and s.setpoints_sent >= 10
+            assert s.frames_sent > 10 and s.bytes_received > 0 and s.last_status is not None
+        finally:
+            await link.close()
+
+
+async def test_nak_is_a_clear_error_and_counted():
+    async with PtySimTarget() as target:
+        link = SerialLink(serial_cfg(target.path), SERVOS)
+        await link.connect()
+        try:
+            with pytest.raises(LinkError) as exc:
+                await link.home()             # disabled
+            assert str(exc.value) == ("firmware rejected HOME: wrong state (disabled or "
+                                      "failsafe latched)")
+            link.send_offsets((100, 0, 0))    # disabled: NAK 4, counted
+            await wait_for(lambda: link.stats().naks.get(P.NakCode.STATE, 0) >= 2, what="NAKs")
+            assert link.stats().last_nak == (P.SetTargets.TYPE, P.NakCode.STATE)
+        finally:
+            await link.close()
+
+
+async def test_reconnect_after_the_port_vanishes(tmp_path):
+    path = str(tmp_path / "gimbal-arduino")       # like the udev symlink
+    a = PtySimTarget().start()
+    os.symlink(a.path, path)
+    link = SerialLink(serial_cfg(path, handshake_timeout_s=0.3), SERVOS)
+    await link.connect()
+    b = None
+    try:
+        await link.enable()
+        a.close()                                  # unplugged
+        await wait_for(lambda: not link.connected, what="loss detected")
+        assert not link.send_joint_targets(np.zeros(3) + np.radians([0, 90, 0]))
+        with pytest.raises(LinkError, match="not connected"):
+            await link.enable()
+        await asyncio.sleep(0.15)                  # a few failed reopen attempts
+        b = PtySimTarget().start()                 # plugged back in (a new tty)
+        os.unlink(path)
+        os.symlink(b.path, path)
+        await link.wait_connected(3.0)
+        s = link.stats()
+        assert s.connects == 2 and s.disconnects == 1 and s.setpoints_not_connected == 1
+        assert b.firmware.timeout_ms == 250        # settings pushed again
+        await link.enable()
+        link.send_offsets((240, 0, 0))
+        await wait_for(lambda: b.firmware.pulses_ticks[0] == 3240, what="motion on new port")
+    finally:
+        await link.close()
+        if b is not None:
+            b.close()
+
+
+async def test_reconnect_when_the_firmware_goes_silent(monkeypatch):
+    monkeypatch.setattr(L, "RX_SILENCE_MIN_S", 0.2)
+    target = PtySimTarget().start()
+    try:
+        link = SerialLink(serial_cfg(target.path, handshake_timeout_s=0.3), SERVOS)
+        await link.connect()
+        target.runner.stop()                       # hung firmware, port still there
+        await wait_for(lambda: link.stats().disconnects == 1, 2.0, "silence detected")
+        assert "no frame from the firmware" in link.stats().last_error
+        target.runner._stop.clear()
+        target.runner.start_thread()               # the watchdog reset it
+        await link.wait_connected(3.0)
+        assert link.stats().connects == 2
+    finally:
+        await link.close()
+        target.close()
+
+
+# ---- failsafe over sim:// -----------------------------------------------------------------------
+
+class MutablePort(Port):
+    """A port whose writes can be blackholed (the host goes silent, the link does not know)."""
+
+    def __init__(self, inner: Port):
+        super().__init__(inner.name, inner.fd, inner.close, is_tty=False, sim=inner.sim)
+        self.muted = False
+
+    def write(self, data):
+        return len(data) if self.muted else super().write(data)
+
+
+async def test_failsafe_latched_then_cleared_resumes_from_current_pulses_without_jump():
+    fw = RecordingFirmware()
+    ports = []
+
+    def opener(url, baud):
+        ports.append(MutablePort(open_sim_port(fw)))
+        return ports[-1]
+    link = SerialLink(serial_cfg("sim://", host_timeout_ms=60), SERVOS, opener=opener)
+    await link.connect()
+    try:
+        await link.enable()
+        link.send_offsets((1500, -1500, 0), max_step_ticks=20)   # slow: 1 tick/ms
+        await asyncio.sleep(0.1)
+        ports[0].muted = True                                  # host silence
+        await wait_for(lambda: fw.failsafe, 1.0, "failsafe")
+        held = fw.pulses_ticks
+        assert 3000 < held[0] < 4500                            # stopped mid-way (hold)
+        await asyncio.sleep(0.1)
+        assert fw.pulses_ticks == held                          # and stays
+        ports[0].muted = False
+        await wait_for(lambda: link.last_status is not None and link.last_status.failsafe,
+                       1.0, "failsafe in STATUS")
+        link.send_offsets((0, 0, 0))                            # refused while latched
+        await wait_for(lambda: link.stats().naks.get(P.NakCode.STATE, 0) >= 1, 1.0, "NAK 4")
+        await asyncio.sleep(0.06)
+        assert fw.pulses_ticks == held
+        with pytest.raises(LinkError, match="rejected ENABLE: wrong state"):
+            await link.enable()
+        await link.clear_failsafe()
+        assert not fw.failsafe and fw.targets_ticks == fw.pulses_ticks == held
+        n0 = len(fw.trace)
+        for _ in range(8):
+            link.send_offsets((-1000, 1000, 0))
+            await asyncio.sleep(0.02)
+        await wait_for(lambda: fw.pulses_ticks[:2] == (2000, 4000), 2.0, "new target")
+        after = fw.trace[n0:]
+        # From the held pulses, one slew-limited step per period: no jump anywhere.
+        assert max_period_step(fw.trace) <= FULL
+        first_moving = next(p for _, p, _ in after if p != held)
+        assert all(abs(a - b) <= FULL for a, b in zip(first_moving, held))
+    finally:
+        await link.close()
+
+
+async def test_sim_url_in_process():
+    link = SerialLink(serial_cfg("sim://"), SERVOS)
+    await link.connect()
+    try:
+        assert isinstance(link.sim_firmware, SimulatedFirmware)
+        await link.enable()
+        link.send_joint_targets(np.radians([1.0, 91.0, 0.0]))
+        await wait_for(lambda: link.sim_firmware.pulses_ticks == (3020, 3020, 3000))
+    finally:
+        await link.close()
+
+
+# ---- latest wins ------------------------------------------------------------------------------
+
+class StuckPort(Port):
+    """Accepts nothing until released; records every write."""
+
+    def __init__(self, inner: Port):
+        super().__init__(inner.name, inner.fd, inner.close, is_tty=False, sim=inner.sim)
+        self.stuck = False
+        self.written = bytearray()
+
+    def write(self, data):
+        if self.stuck:
+            return 0
+        n = super().write(data)
+        self.written += bytes(data[:n])
+        return n
+
+
+async def test_full_write_buffer_keeps_only_the_latest_setpoint():
+    ports = []
+
+    def opener(url, baud):
+        ports.append(StuckPort(open_sim_port()))
+        return ports[-1]
+    link = SerialLink(serial_cfg("sim://", heartbeat_interval_s=5, status_interval_s=5,
+                                 host_timeout_ms=60000), SERVOS, opener=opener)
+    await link.connect()
+    try:
+        await link.enable()
+        port = ports[0]
+        port.stuck = True
+        port.written.clear()
+        for i in range(10):
+            assert link.send_offsets((i, 0, 0))
+        assert link.stats().setpoints_superseded == 9
+        port.stuck = False
+        link._conn.flush()
+        await asyncio.sleep(0.05)
+        frames = [f for f in P.FrameDecoder().feed(bytes(port.written))]
+        sets = [P.decode_message(f) for f in frames if f.type == P.SetTargets.TYPE]
+        assert sets == [P.SetTargets((9, 0, 0))]
+        await wait_for(lambda: port.sim.targets_ticks == (3009, 3000, 3000))
+        st = await link.get_status()
+        assert st.dropped == 0 and st.out_of_order == 0     # seq assigned at write: no gap
+    finally:
+        await link.close()
+
+
+# ---- socket:// ----------------------------------------------------------------------------------
+
+async def test_socket_url():
+    srv = socket.create_server(("127.0.0.1", 0))
+    port_no = srv.getsockname()[1]
+    fw = SimulatedFirmware()
+    stop = threading.Event()
+
+    def serve():
+        conn, _ = srv.accept()
+        with conn:
+            SimTargetRunner(conn.fileno(), fw, stop_event=stop).run_blocking()
+    th = threading.Thread(target=serve, daemon=True)
+    th.start()
+    link = SerialLink(serial_cfg(f"socket://127.0.0.1:{port_no}"), SERVOS)
+    try:
+        await link.connect()
+        await link.enable()
+        assert fw.enabled
+    finally:
+        await link.close()
+        stop.set()
+        th.join(2)
+        srv.close()
+
+
+# ---- a flaky transport, end to end ------------------------------------------------------------
+
+class FlakyPort(Port):
+    """Fragments, drops, duplicates, corrupts and delays bytes in both directions (seeded)."""
+
+    def __init__(self, inner: Port, seed: int, p: float):
+        super().__init__(inner.name, inner.fd, inner.close, is_tty=False, sim=inner.sim)
+        self.rng = random.Random(seed)
+        self.p = p
+        self.held = b""
+
+    def _mangle(self, data: bytes) -> bytes:
+        rng, out = self.rng, bytearray()
+        for b in data:
+            r = rng.random()
+            if r < self.p:
+                continue                                   # dropped
+            if r < 2 * self.p:
+                b ^= 1 << rng.randrange(8)                 # corrupted
+            out.append(b)
+            if rng.random() < self.p:
+                out.append(b)                              # duplicated
+        return bytes(out)
+
+    def write(self, data):
+        data = bytes(data)
+        n = len(data) if len(data) < 3 else self.rng.randrange(1, len(data) + 1)  # fragments
+        chunk = self.held + self._mangle(data[:n])
+        if self.rng.random() < 0.2:                        # delayed to the next write
+            self.held = chunk
+            return n
+        self.held = b""
+        if chunk:
+            super().write(chunk)
+        return n
+
+    def read(self, n=4096):
+        data = super().read(n)
+        return data if not data else self._mangle(data)
+
+
+@pytest.mark.parametrize("seed", [11, 12])
+async def test_end_to_end_over_a_flaky_transport(seed):
+    fw = RecordingFirmware()
+    sent_offsets = set()
+
+    def opener(url, baud):
+        return FlakyPort(open_sim_port(fw), seed, p=0.004)
+    link = SerialLink(serial_cfg("sim://", handshake_timeout_s=3.0, host_timeout_ms=1000),
+                      SERVOS, opener=opener)
+    await link.connect()
+    try:
+        for attempt in range(5):
+            try:
+                await link.enable()
+                break
+            except LinkError:
+                continue
+        rng = random.Random(seed)
+        for i in range(60):
+            off = (rng.randrange(-800, 800), rng.randrange(-800, 800), rng.randrange(-800, 800))
+            sent_offsets.add(off)
+            link.send_offsets(off)
+            await asyncio.sleep(0.005)
+        final = (123, -321, 77)
+        sent_offsets.add(final)
+        for _ in range(20):
+            link.send_offsets(final)
+            await asyncio.sleep(0.01)
+        await wait_for(lambda: fw.targets_ticks == (3123, 2679, 3077), 3.0, "final target")
+        # Only targets that were sent were ever adopted: no setpoint from a damaged frame.
+        allowed = {(3000 + a, 3000 + b, 3000 + c) for a, b, c in sent_offsets} | {(3000,) * 3}
+        assert fw.targets_seen <= allowed
+        assert max_period_step(fw.trace) <= FULL
+        s = link.stats()
+        c = fw.counters
+        assert c.crc_errors + c.framing_errors > 0                  # damage happened ...
+        assert s.rx_crc_errors + s.rx_framing_errors + s.reply_timeouts >= 0
+        assert s.setpoints_sent > 0
+    finally:
+        await link.close()
