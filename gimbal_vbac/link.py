@@ -732,9 +732,11 @@ class SerialLink:
         st.protocol_version, st.fw_version = hello.protocol_version, hello.fw_version_str
         st.last_error = None
         self._connected_evt.set()
-        log.info("%s: firmware %s, protocol %d%s%s", url, hello.fw_version_str,
-                 hello.protocol_version, ", failsafe latched" if hello.failsafe else "",
-                 ", enabled" if hello.enabled else "")
+        log.log(logging.WARNING if hello.failsafe else logging.INFO,
+                "%s: firmware %s, protocol %d%s%s", url, hello.fw_version_str,
+                hello.protocol_version,
+                ", failsafe latched (clear_failsafe() to move again)" if hello.failsafe else "",
+                ", enabled" if hello.enabled else "")
         return hello
 
     async def _handshake(self, conn: _Connection, timeout_s: float) -> P.HelloReply:

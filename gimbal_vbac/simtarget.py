@@ -654,6 +654,9 @@ def _cmd_sim_target(args: argparse.Namespace) -> int:
                           f"{exc.strerror or exc}", file=sys.stderr)
                     return EXIT_USAGE
             print(args.link if args.link else target.path, flush=True)
+            print(f"sim-target: simulated firmware {'.'.join(map(str, FW_VERSION))} on "
+                  f"{target.path}; set serial.port to the path above; Ctrl-C stops",
+                  file=sys.stderr, flush=True)
             try:
                 target.runner.run_blocking()
             finally:

@@ -433,17 +433,21 @@ class FlakyPort(Port):
         self.rng = random.Random(seed)
         self.p = p
         self.held = b""
+        self.damaged = 0                                   # bytes dropped/corrupted/duplicated
 
     def _mangle(self, data: bytes) -> bytes:
         rng, out = self.rng, bytearray()
         for b in data:
             r = rng.random()
             if r < self.p:
+                self.damaged += 1
                 continue                                   # dropped
             if r < 2 * self.p:
+                self.damaged += 1
                 b ^= 1 << rng.randrange(8)                 # corrupted
             out.append(b)
             if rng.random() < self.p:
+                self.damaged += 1
                 out.append(b)                              # duplicated
         return bytes(out)
 
@@ -469,8 +473,11 @@ async def test_end_to_end_over_a_flaky_transport(seed):
     fw = RecordingFirmware()
     sent_offsets = set()
 
+    ports = []
+
     def opener(url, baud):
-        return FlakyPort(open_sim_port(fw), seed, p=0.004)
+        ports.append(FlakyPort(open_sim_port(fw), seed, p=0.004))
+        return ports[-1]
     link = SerialLink(serial_cfg("sim://", handshake_timeout_s=3.0, host_timeout_ms=1000),
                       SERVOS, opener=opener)
     await link.connect()
@@ -499,8 +506,12 @@ async def test_end_to_end_over_a_flaky_transport(seed):
         assert max_period_step(fw.trace) <= FULL
         s = link.stats()
         c = fw.counters
-        assert c.crc_errors + c.framing_errors > 0                  # damage happened ...
-        assert s.rx_crc_errors + s.rx_framing_errors + s.reply_timeouts >= 0
+        damaged = sum(p.damaged for p in ports)
+        assert damaged > 0 and c.crc_errors + c.framing_errors > 0   # damage happened, seen
+        # Every error counted on either side comes from a damaged byte (one byte corrupted to
+        # 0x00 can split a frame into two bad ones): none made up.
+        assert c.crc_errors + c.framing_errors + s.rx_crc_errors + s.rx_framing_errors \
+            <= 2 * damaged
         assert s.setpoints_sent > 0
     finally:
         await link.close()
