@@ -30,7 +30,7 @@ detector:
   min_acquire: 8
 
 tracker:
-  window_px: 21
+  window_px: 9                     # processing px (18 capture px); see docs/vision.md
   pyramid_levels: 3
   fb_threshold_px: 1.0
   ransac_threshold_px: 2.0

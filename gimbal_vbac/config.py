@@ -162,7 +162,9 @@ class DetectorConfig:
 class TrackerConfig:
     """Pyramidal Lucas-Kanade with forward-backward check and a RANSAC homography."""
 
-    window_px: int = opt(21, "LK window side.", unit="px", ge=5, le=101)
+    window_px: int = opt(9, "LK window side in processing pixels (9 at 320x240 covers 18 capture "
+                            "pixels; the patch refinement, not LK, sets the final accuracy).",
+                         unit="px", ge=5, le=101)
     pyramid_levels: int = opt(3, "LK pyramid levels above the base image.", ge=0, le=8)
     max_iterations: int = opt(20, "LK iterations per level.", ge=1, le=1000)
     epsilon: float = opt(0.03, "LK convergence threshold.", unit="px", gt=0, le=10)
@@ -174,7 +176,7 @@ class TrackerConfig:
                             ge=4, le=5000)
     redetect_below: int = opt(40, "Replenish features when fewer than this are tracked.",
                               ge=4, le=5000)
-    refine_patch_px: int = opt(9, "Side of the birth patch each feature is refined against every "
+    refine_patch_px: int = opt(11, "Side of the birth patch each feature is refined against every "
                                   "frame (drift-free sub-pixel positions); 0 turns refinement off.",
                                unit="px", ge=0, le=31)
     refine_iterations: int = opt(2, "Gauss-Newton steps of the patch refinement per frame.",
