@@ -125,8 +125,15 @@ class Port:
             return 0
 
     def close(self) -> None:
+        """Close at once: output still queued in the kernel is discarded first, because closing
+        a tty waits for it to drain (up to 30 s on a device that stopped reading)."""
         if not self.closed:
             self.closed = True
+            if self.is_tty:
+                try:
+                    termios.tcflush(self.fd, termios.TCOFLUSH)
+                except (OSError, termios.error):
+                    pass
             try:
                 self._closer()
             except OSError:
@@ -471,6 +478,11 @@ class SerialLink:
                  reply_timeout_s: float = REPLY_TIMEOUT_S):
         if len(servos) != P.SERVO_COUNT:
             raise ValueError(f"expected {P.SERVO_COUNT} servo configs, got {len(servos)}")
+        if serial.heartbeat_interval_s * 1000.0 >= serial.host_timeout_ms:
+            # An idle host would trip the firmware's failsafe between two heartbeats.
+            raise ValueError(f"serial.heartbeat_interval_s ({serial.heartbeat_interval_s:g} s) "
+                             f"must be shorter than serial.host_timeout_ms "
+                             f"({serial.host_timeout_ms} ms)")
         self.cfg = serial
         self.servos = tuple(servos)
         self._opener = opener
@@ -543,7 +555,8 @@ class SerialLink:
         conn, self._conn = self._conn, None
         if conn is not None and not conn.lost.is_set():
             deadline = time.monotonic() + CLOSE_FLUSH_S
-            while (conn.out or conn.queue) and time.monotonic() < deadline:
+            while (conn.out or conn.queue or conn.port.out_waiting()) \
+                    and time.monotonic() < deadline:
                 await asyncio.sleep(OUT_POLL_S)
             conn.mark_lost("closed")
         self._stats.connected = False
@@ -742,7 +755,10 @@ class SerialLink:
     async def _handshake(self, conn: _Connection, timeout_s: float) -> P.HelloReply:
         deadline = time.monotonic() + timeout_s
         # A leading 0x00 ends any partial frame left in the firmware's buffer (PROTOCOL.md §1).
-        conn.port.write(b"\x00")
+        try:
+            conn.port.write(b"\x00")
+        except OSError as exc:
+            conn.mark_lost(f"write failed: {exc.strerror or exc}")
         while True:
             left = deadline - time.monotonic()
             if left <= 0:

@@ -89,6 +89,12 @@ def test_calibration_from_config_in_ticks():
     assert fast.max_speed_ticks_s == 0xFFFF          # saturated to u16
 
 
+def test_heartbeat_must_beat_the_firmware_timeout():
+    with pytest.raises(ValueError, match=r"serial.heartbeat_interval_s \(0.3 s\) must be shorter "
+                                         r"than serial.host_timeout_ms \(250 ms\)"):
+        SerialLink(serial_cfg("sim://", heartbeat_interval_s=0.3), SERVOS)
+
+
 # ---- opening ports --------------------------------------------------------------------------
 
 def test_refuses_1200_baud():

@@ -17,8 +17,11 @@ import time
 from pathlib import Path
 
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
+try:
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+except ImportError:                    # pragma: no cover - the seeded loop below still runs
+    given = None
 
 from gimbal_vbac import protocol as P
 from gimbal_vbac.simtarget import (EEPROM_SIZE, PERIOD_MS, PtySimTarget, SimTargetRunner,
@@ -428,29 +431,38 @@ def test_eeprom_image_too_big():
         SimulatedFirmware(b"\x00" * 1025)
 
 
-@settings(max_examples=150, deadline=None)
-@given(st.lists(st.binary(max_size=60), max_size=10), st.integers(0, 2**32 - 1))
-def test_garbage_never_applies_a_setpoint(chunks, seed):
-    """Random bytes (frames failing CRC/length checks) never move a target."""
+def check_garbage_applies_nothing(chunks, seed) -> None:
+    """Random bytes around a corrupted real setpoint frame never move a target."""
     fw = SimulatedFirmware()
     fw.receive(P.encode_frame(P.Enable(), 0))
     before = fw.targets_ticks
     rng = random.Random(seed)
     good = P.encode_frame(P.SetTargets((500, 500, 500)), 1)
     for c in chunks:
-        # Corrupt a real setpoint frame somewhere inside the garbage (one bit).
         bad = bytearray(good)
         k = rng.randrange(len(bad) - 1)
         bit = rng.randrange(8)
         if bad[k] == 1 << bit:            # keep it COBS (no 0x00 inside): flip another bit
             bit = (bit + 1) % 8
         bad[k] ^= 1 << bit
-        out = fw.receive(c + b"\x00" + bytes(bad))
-        P.FrameDecoder().feed(out)
-        if fw.targets_ticks != before:
-            # Only possible if a frame really passed the CRC: then it must be a SET_TARGETS
-            # whose body checks out.
-            pytest.fail(f"setpoint applied from corrupt input {c.hex()} {bytes(bad).hex()}")
+        fw.receive(c + b"\x00" + bytes(bad))
+        assert fw.targets_ticks == before, \
+            f"setpoint applied from corrupt input {c.hex()} {bytes(bad).hex()}"
+
+
+def test_garbage_never_applies_a_setpoint_seeded():
+    rng = random.Random(77)
+    for i in range(200):
+        chunks = [bytes(rng.randrange(256) for _ in range(rng.randrange(60)))
+                  for _ in range(rng.randrange(10))]
+        check_garbage_applies_nothing(chunks, i)
+
+
+if given is not None:
+    @settings(max_examples=150, deadline=None)
+    @given(st.lists(st.binary(max_size=60), max_size=10), st.integers(0, 2**32 - 1))
+    def test_garbage_never_applies_a_setpoint(chunks, seed):
+        check_garbage_applies_nothing(chunks, seed)
 
 
 # ---- real-time runners ----------------------------------------------------------------------
