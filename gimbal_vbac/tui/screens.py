@@ -64,6 +64,7 @@ class MainScreen(Screen):
         self._errors: deque[float] = deque(maxlen=ERROR_HISTORY)
         self._last_frame = None
         self._mounted = False     # watchers may fire before compose; on_mount catches up
+        self._texts: dict[str, str] = {}
 
     # typed access to the widgets
     @property
@@ -113,13 +114,21 @@ class MainScreen(Screen):
             self._last_frame = t.frame_index
             self._errors.append(t.error_px if math.isfinite(t.error_px) else 0.0)
             self.query_one("#err-spark", Sparkline).data = list(self._errors)
-        label = self.query_one("#err-label", Label)
-        label.update(f"err {t.error_px:.1f}px" if math.isfinite(t.error_px) else "err —")
-        self.query_one("#message", Static).update(t.message)
-        self.query_one("#stages", Static).update(_stages_text(t.stage_ms))
+        self._set_text("#err-label", f"err {t.error_px:.1f}px" if math.isfinite(t.error_px)
+                       else "err —")
+        self._set_text("#message", t.message)
+        self._set_text("#stages", _stages_text(t.stage_ms))
         locked = t.state in LOCKED_STATES
-        self.hold_button.label = "Release" if locked else "Hold"
-        self.hold_button.variant = "warning" if locked else "success"
+        label, variant = ("Release", "warning") if locked else ("Hold", "success")
+        if str(self.hold_button.label) != label:      # a label change costs a layout pass
+            self.hold_button.label = label
+            self.hold_button.variant = variant
+
+    def _set_text(self, selector: str, text: str) -> None:
+        """Update a Static only when its text changes (each update re-lays out the screen)."""
+        if self._texts.get(selector) != text:
+            self._texts[selector] = text
+            self.query_one(selector, Static).update(text)
 
     def watch_connected(self, connected: bool) -> None:
         if self._mounted:
@@ -127,7 +136,7 @@ class MainScreen(Screen):
 
     def watch_notice(self, text: str) -> None:
         if self._mounted:
-            self.query_one("#notice", Static).update(text)
+            self._set_text("#notice", text)
 
     def watch_show_plot(self, show_plot: bool) -> None:
         self.set_class(show_plot, "-show-plot")
