@@ -1,0 +1,611 @@
+/*
+ * fw_core.c - protocol and servo state core; see fw_core.h and PROTOCOL.md.
+ *
+ * Nothing in here touches hardware: pulses, outputs, EEPROM and serial bytes go through the
+ * fw_hal_t callbacks. Every change of a commanded pulse happens in period_update(), one slew
+ * step per 20 ms period, so the servos never jump.
+ */
+#include "fw_core.h"
+
+#include <string.h>
+
+/* ---- little-endian helpers -------------------------------------------------------------- */
+
+static uint16_t get_u16(const uint8_t *p) { return (uint16_t)(p[0] | ((uint16_t)p[1] << 8)); }
+
+static void put_u16(uint8_t *p, uint16_t v)
+{
+    p[0] = (uint8_t)v;
+    p[1] = (uint8_t)(v >> 8);
+}
+
+static void put_u32(uint8_t *p, uint32_t v)
+{
+    put_u16(p, (uint16_t)v);
+    put_u16(p + 2, (uint16_t)(v >> 16));
+}
+
+static void inc_sat(uint16_t *counter)
+{
+    if (*counter != 0xFFFFu) {
+        ++*counter;
+    }
+}
+
+/* ---- CRC-16/CCITT-FALSE: poly 0x1021, init 0xFFFF, no reflection, xorout 0 (§1) ---------- */
+
+uint16_t fw_crc16(const uint8_t *data, size_t n, uint16_t crc)
+{
+    while (n--) {
+        crc ^= (uint16_t)((uint16_t)*data++ << 8);
+        for (uint8_t bit = 0; bit < 8; ++bit) {
+            crc = (crc & 0x8000u) ? (uint16_t)((crc << 1) ^ 0x1021u) : (uint16_t)(crc << 1);
+        }
+    }
+    return crc;
+}
+
+/* ---- COBS (§1) ---------------------------------------------------------------------------- */
+
+size_t fw_cobs_encode(const uint8_t *in, size_t n, uint8_t *out)
+{
+    size_t code_at = 0; /* where the code byte of the current block goes */
+    size_t o = 1;
+    uint8_t code = 1;
+    for (size_t i = 0; i < n; ++i) {
+        if (in[i] == 0) {
+            out[code_at] = code;
+            code_at = o++;
+            code = 1;
+        } else {
+            out[o++] = in[i];
+            if (++code == 0xFF) { /* full 254-byte block: no implied zero follows */
+                out[code_at] = code;
+                code_at = o++;
+                code = 1;
+            }
+        }
+    }
+    out[code_at] = code;
+    return o;
+}
+
+int fw_cobs_decode(const uint8_t *in, size_t n, uint8_t *out)
+{
+    size_t i = 0, o = 0;
+    while (i < n) {
+        uint8_t code = in[i++];
+        if (code == 0 || i + code - 1u > n) {
+            return -1; /* a zero inside the block, or a block running past the end */
+        }
+        for (uint8_t k = 1; k < code; ++k) {
+            if (in[i] == 0) {
+                return -1;
+            }
+            out[o++] = in[i++];
+        }
+        if (code != 0xFF && i < n) {
+            out[o++] = 0; /* implied zero between blocks, not after the last one */
+        }
+    }
+    return (int)o;
+}
+
+/* ---- output ------------------------------------------------------------------------------- */
+
+static void send(fw_core_t *c, uint8_t type, uint8_t seq, const uint8_t *payload, uint8_t len)
+{
+    uint8_t body[FW_BODY_MAX];
+    uint8_t wire[FW_WIRE_MAX];
+    body[0] = type;
+    body[1] = seq;
+    memcpy(body + 2, payload, len);
+    put_u16(body + 2 + len, fw_crc16(body, 2u + len, 0xFFFFu));
+    size_t n = fw_cobs_encode(body, 4u + len, wire);
+    wire[n++] = 0;
+    if (c->hal && c->hal->tx) {
+        c->hal->tx(c->hal->ctx, wire, (uint16_t)n);
+    }
+}
+
+static void send_ack(fw_core_t *c, uint8_t seq, uint8_t type) { send(c, FW_MSG_ACK, seq, &type, 1); }
+
+static void send_nak(fw_core_t *c, uint8_t seq, uint8_t type, uint8_t code)
+{
+    uint8_t p[2] = {type, code};
+    send(c, FW_MSG_NAK, seq, p, 2);
+}
+
+static void set_outputs(fw_core_t *c, int on)
+{
+    if (c->hal && c->hal->outputs) {
+        c->hal->outputs(c->hal->ctx, on);
+    }
+}
+
+static void publish_pulses(fw_core_t *c)
+{
+    if (c->hal && c->hal->pulses) {
+        c->hal->pulses(c->hal->ctx, c->pulse);
+    }
+}
+
+/* ---- calibration and EEPROM --------------------------------------------------------------- */
+
+static void set_defaults(fw_core_t *c)
+{
+    for (uint8_t i = 0; i < FW_SERVO_COUNT; ++i) {
+        c->cal[i].min_pulse = FW_DEFAULT_MIN;
+        c->cal[i].max_pulse = FW_DEFAULT_MAX;
+        c->cal[i].centre_pulse = FW_DEFAULT_CENTRE;
+        c->cal[i].direction = 1;
+        c->cal[i].max_speed = FW_DEFAULT_MAX_SPEED;
+    }
+    c->fs_timeout_ms = FW_DEFAULT_TIMEOUT_MS;
+    c->fs_action = FW_FS_HOLD;
+}
+
+static int cal_valid(uint16_t min, uint16_t max, uint16_t centre, int8_t dir, uint16_t speed)
+{
+    return FW_PULSE_LIMIT_MIN <= min && min < centre && centre < max &&
+           max <= FW_PULSE_LIMIT_MAX && (dir == 1 || dir == -1) && speed >= 1;
+}
+
+static int failsafe_valid(uint16_t timeout_ms, uint8_t action)
+{
+    return timeout_ms >= FW_TIMEOUT_MIN_MS && timeout_ms <= FW_TIMEOUT_MAX_MS &&
+           action <= FW_FS_RELEASE;
+}
+
+/* Per servo: min, max, centre, direction, max_speed (9 bytes, as in HELLO_REPLY). */
+static void put_cal(uint8_t *p, const fw_cal_t *cal)
+{
+    put_u16(p, cal->min_pulse);
+    put_u16(p + 2, cal->max_pulse);
+    put_u16(p + 4, cal->centre_pulse);
+    p[6] = (uint8_t)cal->direction;
+    put_u16(p + 7, cal->max_speed);
+}
+
+static void build_record(const fw_core_t *c, uint8_t *rec)
+{
+    put_u16(rec, FW_EEPROM_MAGIC);
+    rec[2] = FW_EEPROM_VERSION;
+    for (uint8_t i = 0; i < FW_SERVO_COUNT; ++i) {
+        put_cal(rec + 3 + 9 * i, &c->cal[i]);
+    }
+    uint8_t *p = rec + 3 + 9 * FW_SERVO_COUNT;
+    put_u16(p, c->fs_timeout_ms);
+    p[2] = c->fs_action;
+    put_u16(rec + FW_EEPROM_RECORD_LEN - 2, fw_crc16(rec, FW_EEPROM_RECORD_LEN - 2, 0xFFFFu));
+}
+
+/* Load the record if magic, version, CRC and every value are valid; else keep defaults. */
+static void load_record(fw_core_t *c)
+{
+    uint8_t rec[FW_EEPROM_RECORD_LEN];
+    set_defaults(c);
+    c->cal_from_eeprom = 0;
+    if (!c->hal || !c->hal->eeprom_read ||
+        c->hal->eeprom_read(c->hal->ctx, FW_EEPROM_ADDR, rec, sizeof rec) != 0) {
+        return;
+    }
+    if (get_u16(rec) != FW_EEPROM_MAGIC || rec[2] != FW_EEPROM_VERSION ||
+        get_u16(rec + sizeof rec - 2) != fw_crc16(rec, sizeof rec - 2, 0xFFFFu)) {
+        return;
+    }
+    fw_cal_t cal[FW_SERVO_COUNT];
+    for (uint8_t i = 0; i < FW_SERVO_COUNT; ++i) {
+        const uint8_t *p = rec + 3 + 9 * i;
+        cal[i].min_pulse = get_u16(p);
+        cal[i].max_pulse = get_u16(p + 2);
+        cal[i].centre_pulse = get_u16(p + 4);
+        cal[i].direction = (int8_t)p[6];
+        cal[i].max_speed = get_u16(p + 7);
+        if (!cal_valid(cal[i].min_pulse, cal[i].max_pulse, cal[i].centre_pulse,
+                       cal[i].direction, cal[i].max_speed)) {
+            return;
+        }
+    }
+    const uint8_t *p = rec + 3 + 9 * FW_SERVO_COUNT;
+    if (!failsafe_valid(get_u16(p), p[2])) {
+        return;
+    }
+    memcpy(c->cal, cal, sizeof cal);
+    c->fs_timeout_ms = get_u16(p);
+    c->fs_action = p[2];
+    c->cal_from_eeprom = 1;
+}
+
+static int save_record(fw_core_t *c)
+{
+    uint8_t rec[FW_EEPROM_RECORD_LEN];
+    uint8_t back[FW_EEPROM_RECORD_LEN];
+    build_record(c, rec);
+    if (!c->hal || !c->hal->eeprom_write || !c->hal->eeprom_read ||
+        c->hal->eeprom_write(c->hal->ctx, FW_EEPROM_ADDR, rec, sizeof rec) != 0 ||
+        c->hal->eeprom_read(c->hal->ctx, FW_EEPROM_ADDR, back, sizeof back) != 0 ||
+        memcmp(rec, back, sizeof rec) != 0) {
+        return -1;
+    }
+    return 0;
+}
+
+static uint16_t clamp_pulse(const fw_cal_t *cal, int32_t pulse)
+{
+    if (pulse < cal->min_pulse) {
+        return cal->min_pulse;
+    }
+    if (pulse > cal->max_pulse) {
+        return cal->max_pulse;
+    }
+    return (uint16_t)pulse;
+}
+
+/* ---- time, failsafe, slew ----------------------------------------------------------------- */
+
+static void hold_targets(fw_core_t *c)
+{
+    memcpy(c->target, c->pulse, sizeof c->target);
+}
+
+/* §8: armed only while enabled; latches at now - last valid host frame >= timeout. */
+static void failsafe_check(fw_core_t *c)
+{
+    if (!c->enabled || c->failsafe || c->now_ms - c->last_host_ms < c->fs_timeout_ms) {
+        return;
+    }
+    c->failsafe = 1;
+    switch (c->fs_action) {
+    case FW_FS_HOME:
+        for (uint8_t i = 0; i < FW_SERVO_COUNT; ++i) {
+            c->target[i] = c->cal[i].centre_pulse;
+        }
+        break;
+    case FW_FS_RELEASE:
+        hold_targets(c);
+        c->enabled = 0;
+        set_outputs(c, 0);
+        break;
+    default: /* hold: stop where the servos are */
+        hold_targets(c);
+        break;
+    }
+}
+
+/* §5/§8: the only place a commanded pulse changes; at most `step` ticks per period. */
+static void period_update(fw_core_t *c)
+{
+    for (uint8_t i = 0; i < FW_SERVO_COUNT; ++i) {
+        /* ticks/s * 20 ms / 1000: 12000 ticks/s -> 240 ticks (120 us) per period */
+        uint16_t step = (uint16_t)(((uint32_t)c->cal[i].max_speed * FW_PERIOD_MS) / 1000u);
+        if (step < 1) {
+            step = 1;
+        }
+        if (c->failsafe && c->fs_action == FW_FS_HOME) {
+            step = (uint16_t)(step / 4u); /* failsafe home: quarter speed */
+            if (step < 1) {
+                step = 1;
+            }
+        }
+        if (c->max_step > 0 && c->max_step < step) {
+            step = c->max_step;
+        }
+        uint16_t p = c->pulse[i], t = c->target[i];
+        if (p < t) {
+            p = (uint16_t)((t - p > step) ? p + step : t);
+        } else if (p > t) {
+            p = (uint16_t)((p - t > step) ? p - step : t);
+        }
+        c->pulse[i] = p;
+    }
+    publish_pulses(c);
+}
+
+void fw_period(fw_core_t *c)
+{
+    c->now_ms = c->next_period_ms;
+    c->next_period_ms += FW_PERIOD_MS;
+    failsafe_check(c);
+    period_update(c);
+}
+
+void fw_advance(fw_core_t *c, uint32_t now_ms)
+{
+    if ((int32_t)(now_ms - c->now_ms) < 0) {
+        return; /* never backwards */
+    }
+    while ((int32_t)(now_ms - c->next_period_ms) >= 0) {
+        fw_period(c);
+    }
+    c->now_ms = now_ms;
+    failsafe_check(c);
+}
+
+/* ---- message handling --------------------------------------------------------------------- */
+
+static void send_hello_reply(fw_core_t *c, uint8_t seq)
+{
+    uint8_t p[9 + 9 * FW_SERVO_COUNT];
+    p[0] = FW_PROTOCOL_VERSION;
+    p[1] = FW_VERSION_MAJOR;
+    p[2] = FW_VERSION_MINOR;
+    p[3] = FW_VERSION_PATCH;
+    p[4] = FW_SERVO_COUNT;
+    p[5] = (uint8_t)((c->enabled ? FW_HELLO_ENABLED : 0) | (c->failsafe ? FW_HELLO_FAILSAFE : 0) |
+                     (c->cal_from_eeprom ? FW_HELLO_CAL_EEPROM : 0));
+    put_u16(p + 6, c->fs_timeout_ms);
+    p[8] = c->fs_action;
+    for (uint8_t i = 0; i < FW_SERVO_COUNT; ++i) {
+        put_cal(p + 9 + 9 * i, &c->cal[i]);
+    }
+    send(c, FW_MSG_HELLO_REPLY, seq, p, sizeof p);
+}
+
+static void send_status(fw_core_t *c, uint8_t seq)
+{
+    uint8_t p[19];
+    for (uint8_t i = 0; i < FW_SERVO_COUNT; ++i) {
+        put_u16(p + 2 * i, c->pulse[i]);
+    }
+    p[6] = (uint8_t)((c->enabled ? FW_STATUS_ENABLED : 0) | (c->failsafe ? FW_STATUS_FAILSAFE : 0) |
+                     (uint8_t)((c->at_limit & 0x07u) << 2) |
+                     (c->cal_from_eeprom ? FW_STATUS_CAL_EEPROM : 0));
+    put_u16(p + 7, c->crc_errors);
+    put_u16(p + 9, c->framing_errors);
+    put_u16(p + 11, c->dropped);
+    put_u16(p + 13, c->out_of_order);
+    put_u32(p + 15, c->now_ms);
+    send(c, FW_MSG_STATUS, seq, p, sizeof p);
+}
+
+/* §2: returns 1 if the frame is in order (or after losses), 0 if out of order. */
+static int track_seq(fw_core_t *c, uint8_t seq)
+{
+    if (!c->seq_valid) {
+        c->seq_valid = 1;
+        c->last_seq = seq;
+        return 1;
+    }
+    uint8_t d = (uint8_t)(seq - c->last_seq);
+    if (d == 0 || d > 128) {
+        inc_sat(&c->out_of_order);
+        return 0; /* keep last_seq: the newest frame seen stays the reference */
+    }
+    for (uint8_t k = 1; k < d; ++k) {
+        inc_sat(&c->dropped);
+    }
+    c->last_seq = seq;
+    return 1;
+}
+
+static void handle_set_targets(fw_core_t *c, uint8_t seq, const uint8_t *p, uint8_t len,
+                               int in_order)
+{
+    if (len != 6 && len != 8) {
+        send_nak(c, seq, FW_MSG_SET_TARGETS, FW_NAK_LENGTH);
+        return;
+    }
+    if (!c->version_ok) {
+        send_nak(c, seq, FW_MSG_SET_TARGETS, FW_NAK_VERSION);
+        return;
+    }
+    if (!in_order) {
+        return; /* stale setpoint: never overrides a newer one, not answered */
+    }
+    if (!c->enabled || c->failsafe) {
+        send_nak(c, seq, FW_MSG_SET_TARGETS, FW_NAK_STATE);
+        return;
+    }
+    c->at_limit = 0;
+    for (uint8_t i = 0; i < FW_SERVO_COUNT; ++i) {
+        const fw_cal_t *cal = &c->cal[i];
+        int32_t offset = (int16_t)get_u16(p + 2 * i);
+        int32_t want = (int32_t)cal->centre_pulse + (int32_t)cal->direction * offset;
+        c->target[i] = clamp_pulse(cal, want);
+        if (c->target[i] != want) {
+            c->at_limit |= (uint8_t)(1u << i);
+        }
+    }
+    c->max_step = (len == 8) ? get_u16(p + 6) : 0;
+}
+
+static void handle_set_calibration(fw_core_t *c, uint8_t seq, const uint8_t *p, uint8_t len)
+{
+    if (len != 10) {
+        send_nak(c, seq, FW_MSG_SET_CALIBRATION, FW_NAK_LENGTH);
+        return;
+    }
+    uint8_t servo = p[0];
+    uint16_t min = get_u16(p + 1), max = get_u16(p + 3), centre = get_u16(p + 5);
+    int8_t dir = (int8_t)p[7];
+    uint16_t speed = get_u16(p + 8);
+    if (servo >= FW_SERVO_COUNT || !cal_valid(min, max, centre, dir, speed)) {
+        send_nak(c, seq, FW_MSG_SET_CALIBRATION, FW_NAK_VALUE);
+        return;
+    }
+    fw_cal_t *cal = &c->cal[servo];
+    cal->min_pulse = min;
+    cal->max_pulse = max;
+    cal->centre_pulse = centre;
+    cal->direction = dir;
+    cal->max_speed = speed;
+    /* §4: re-clamp into the new range */
+    c->pulse[servo] = clamp_pulse(cal, c->pulse[servo]);
+    c->target[servo] = clamp_pulse(cal, c->target[servo]);
+    send_ack(c, seq, FW_MSG_SET_CALIBRATION);
+}
+
+static void handle_frame(fw_core_t *c, const uint8_t *body, uint8_t body_len)
+{
+    uint8_t type = body[0], seq = body[1];
+    const uint8_t *p = body + 2;
+    uint8_t len = (uint8_t)(body_len - 4u);
+
+    c->last_host_ms = c->now_ms; /* §5: any valid frame restarts the silence timer */
+    if (type == FW_MSG_HELLO) {
+        c->seq_valid = 0; /* §4: HELLO resets the sequence tracking */
+    }
+    int in_order = track_seq(c, seq);
+
+    switch (type) {
+    case FW_MSG_HELLO:
+        if (len != 1) {
+            send_nak(c, seq, type, FW_NAK_LENGTH);
+            return;
+        }
+        c->version_ok = (p[0] == FW_PROTOCOL_VERSION);
+        send_hello_reply(c, seq);
+        return;
+    case FW_MSG_SET_TARGETS:
+        handle_set_targets(c, seq, p, len, in_order);
+        return;
+    case FW_MSG_SET_CALIBRATION:
+        handle_set_calibration(c, seq, p, len);
+        return;
+    case FW_MSG_PING:
+        if (len > 8) {
+            send_nak(c, seq, type, FW_NAK_LENGTH);
+            return;
+        }
+        send(c, FW_MSG_PONG, seq, p, len);
+        return;
+    case FW_MSG_SET_FAILSAFE:
+        if (len != 3) {
+            send_nak(c, seq, type, FW_NAK_LENGTH);
+            return;
+        }
+        if (!failsafe_valid(get_u16(p), p[2])) {
+            send_nak(c, seq, type, FW_NAK_VALUE);
+            return;
+        }
+        c->fs_timeout_ms = get_u16(p);
+        c->fs_action = p[2];
+        send_ack(c, seq, type);
+        return;
+    case FW_MSG_ENABLE:
+    case FW_MSG_DISABLE:
+    case FW_MSG_HOME:
+    case FW_MSG_SAVE_CALIBRATION:
+    case FW_MSG_GET_STATUS:
+    case FW_MSG_CLEAR_FAILSAFE:
+        if (len != 0) {
+            send_nak(c, seq, type, FW_NAK_LENGTH);
+            return;
+        }
+        break;
+    default:
+        send_nak(c, seq, type, FW_NAK_UNKNOWN_TYPE);
+        return;
+    }
+
+    /* commands without payload */
+    switch (type) {
+    case FW_MSG_ENABLE:
+        if (!c->version_ok) {
+            send_nak(c, seq, type, FW_NAK_VERSION);
+        } else if (c->failsafe) {
+            send_nak(c, seq, type, FW_NAK_STATE);
+        } else {
+            /* §4: start from the last commanded pulse; nothing moves until a setpoint */
+            c->enabled = 1;
+            hold_targets(c);
+            set_outputs(c, 1);
+            send_ack(c, seq, type);
+        }
+        return;
+    case FW_MSG_DISABLE:
+        c->enabled = 0;
+        set_outputs(c, 0);
+        send_ack(c, seq, type);
+        return;
+    case FW_MSG_HOME:
+        if (!c->version_ok) {
+            send_nak(c, seq, type, FW_NAK_VERSION);
+        } else if (!c->enabled || c->failsafe) {
+            send_nak(c, seq, type, FW_NAK_STATE);
+        } else {
+            for (uint8_t i = 0; i < FW_SERVO_COUNT; ++i) {
+                c->target[i] = c->cal[i].centre_pulse;
+            }
+            c->at_limit = 0;
+            send_ack(c, seq, type);
+        }
+        return;
+    case FW_MSG_SAVE_CALIBRATION:
+        if (save_record(c) != 0) {
+            send_nak(c, seq, type, FW_NAK_EEPROM);
+        } else {
+            send_ack(c, seq, type);
+        }
+        return;
+    case FW_MSG_GET_STATUS:
+        send_status(c, seq);
+        return;
+    case FW_MSG_CLEAR_FAILSAFE:
+        /* §5: continue from where the servos are, never towards an old target */
+        c->failsafe = 0;
+        hold_targets(c);
+        send_ack(c, seq, type);
+        return;
+    default:
+        return;
+    }
+}
+
+/* A complete COBS block (without its 0x00) arrived. */
+static void end_of_frame(fw_core_t *c)
+{
+    uint8_t body[FW_WIRE_MAX];
+    if (c->rx_overflow) {
+        inc_sat(&c->framing_errors);
+        return;
+    }
+    if (c->rx_len == 0) {
+        return; /* §1: a lone 0x00 is a flush, not an error */
+    }
+    int n = fw_cobs_decode(c->rx, c->rx_len, body);
+    if (n < (int)FW_BODY_MIN || n > (int)FW_BODY_MAX) {
+        inc_sat(&c->framing_errors);
+        return;
+    }
+    uint16_t got = get_u16(body + n - 2);
+    if (got != fw_crc16(body, (size_t)n - 2u, 0xFFFFu)) {
+        inc_sat(&c->crc_errors);
+        return;
+    }
+    handle_frame(c, body, (uint8_t)n);
+}
+
+void fw_rx(fw_core_t *c, const uint8_t *data, size_t n)
+{
+    for (size_t i = 0; i < n; ++i) {
+        uint8_t b = data[i];
+        if (b == 0) {
+            end_of_frame(c);
+            c->rx_len = 0;
+            c->rx_overflow = 0;
+        } else if (c->rx_len < FW_WIRE_MAX - 1u) {
+            c->rx[c->rx_len++] = b;
+        } else {
+            c->rx_overflow = 1; /* longer than any valid frame: resync on the next 0x00 */
+        }
+    }
+}
+
+/* ---- reset -------------------------------------------------------------------------------- */
+
+void fw_init(fw_core_t *c, const fw_hal_t *hal)
+{
+    memset(c, 0, sizeof *c);
+    c->hal = hal;
+    c->next_period_ms = FW_PERIOD_MS;
+    c->version_ok = 1;
+    load_record(c);
+    for (uint8_t i = 0; i < FW_SERVO_COUNT; ++i) {
+        c->pulse[i] = c->cal[i].centre_pulse;
+        c->target[i] = c->pulse[i];
+    }
+    set_outputs(c, 0);
+    publish_pulses(c);
+}
