@@ -60,6 +60,10 @@ def build_parser() -> argparse.ArgumentParser:
     p_demo = sub.add_parser("demo", help="kinematic closed loop of the IBVS law (perfect actuation)")
     add_demo_arguments(p_demo)
     p_demo.set_defaults(func=_cmd_demo)
+
+    from .tui import add_cli as add_tui_cli
+
+    add_tui_cli(sub)
     return parser
 
 
