@@ -38,7 +38,8 @@ import numpy as np
 from . import protocol as P
 from .config import SerialConfig, ServoConfig
 
-__all__ = ["LinkError", "Port", "open_port", "open_sim_port", "SerialLink", "LinkStats", "joint_to_offsets_ticks",
+__all__ = ["LinkError", "Port", "open_port", "open_sim_port", "SerialLink", "LinkStats",
+           "joint_to_offsets_ticks", "joint_rate_to_ticks_s",
            "calibration_from_config", "BOOTLOADER_BAUD"]
 
 log = logging.getLogger(__name__)
@@ -224,6 +225,17 @@ def joint_to_offsets_ticks(q_rad: np.ndarray, servos: tuple[ServoConfig, ...]) -
         ticks = round(P.TICKS_PER_US * (math.degrees(qi) - s.zero_offset_deg) * s.us_per_deg)
         out.append(max(-0x8000, min(0x7FFF, ticks)))
     return tuple(out)
+
+
+def joint_rate_to_ticks_s(rate_rad_s: np.ndarray, servos: tuple[ServoConfig, ...]) -> tuple[int, int, int]:
+    """SET_TARGETS extrapolation rates for joint rates (rad/s, (3,)): ticks/s, before the
+    direction; saturated to i16."""
+    r = np.asarray(rate_rad_s, dtype=float).reshape(-1)
+    if r.shape != (len(servos),) or not np.all(np.isfinite(r)):
+        raise ValueError(f"joint rates: expected {len(servos)} finite rates in rad/s, got "
+                         f"{rate_rad_s!r}")
+    return tuple(max(-0x8000, min(0x7FFF, round(P.TICKS_PER_US * math.degrees(ri) * s.us_per_deg)))
+                 for ri, s in zip(r, servos))
 
 
 def calibration_from_config(s: ServoConfig) -> P.ServoCalibration:
@@ -606,14 +618,21 @@ class SerialLink:
         self._record_rtt(rtt)
         return rtt
 
-    def send_joint_targets(self, q_rad, max_step_ticks: Optional[int] = None) -> bool:
-        """Stream a setpoint (joint angles in rad, (3,)). Returns False when no link is up.
-        Never blocks; an unsent older setpoint is replaced (latest wins)."""
-        return self.send_offsets(joint_to_offsets_ticks(q_rad, self.servos), max_step_ticks)
+    def send_joint_targets(self, q_rad, rate_rad_s=None,
+                            max_step_ticks: Optional[int] = None) -> bool:
+        """Stream a setpoint: joint angles (rad, (3,)) and optionally joint rates (rad/s, (3,))
+        that the firmware extrapolates the target with for up to 60 ms. Returns False when no
+        link is up. Never blocks; an unsent older setpoint is replaced (latest wins)."""
+        rates = None if rate_rad_s is None else joint_rate_to_ticks_s(rate_rad_s, self.servos)
+        return self.send_offsets(joint_to_offsets_ticks(q_rad, self.servos), max_step_ticks,
+                                 rates)
 
-    def send_offsets(self, offsets_ticks, max_step_ticks: Optional[int] = None) -> bool:
-        """Stream a setpoint as raw offsets (ticks from the centre, before direction)."""
-        msg = P.SetTargets(tuple(int(o) for o in offsets_ticks), max_step_ticks)
+    def send_offsets(self, offsets_ticks, max_step_ticks: Optional[int] = None,
+                     rates_ticks_s=None) -> bool:
+        """Stream a setpoint as raw offsets (ticks from the centre, before direction), with
+        optional max_step (ticks per 20 ms period) and rates (ticks/s)."""
+        msg = P.SetTargets(tuple(int(o) for o in offsets_ticks), max_step_ticks,
+                           None if rates_ticks_s is None else tuple(int(r) for r in rates_ticks_s))
         if not self.connected:
             self._stats.setpoints_not_connected += 1
             return False

@@ -325,8 +325,11 @@ class Message:
     def _check_length(cls, payload: bytes, allowed: Iterable[int] | None = None) -> None:
         allowed = tuple(allowed) if allowed is not None else (cls.LENGTH,)
         if len(payload) not in allowed:
-            exp = " or ".join(str(a) for a in allowed) if len(allowed) <= 3 else \
-                f"{min(allowed)}..{max(allowed)}"
+            if len(allowed) > 3:
+                exp = f"{min(allowed)}..{max(allowed)}"
+            else:
+                exp = " or ".join([", ".join(str(a) for a in allowed[:-1]), str(allowed[-1])]
+                                  if len(allowed) > 1 else [str(allowed[0])])
             raise ProtocolError(f"{cls.NAME}: payload length {len(payload)}, expected {exp}")
 
     @classmethod
@@ -359,13 +362,16 @@ class Hello(Message):
 
 @dataclass(frozen=True)
 class SetTargets(Message):
-    """Setpoint offsets from the centre pulse (ticks, before direction) and optional max_step."""
+    """Setpoint offsets from the centre pulse (ticks, before direction), optional max_step
+    (ticks per 20 ms period, 0 = none) and optional extrapolation rates (ticks/s, before
+    direction). Rates need the max_step field on the wire: given rates, max_step None is 0."""
 
     TYPE: ClassVar[int] = 0x02
     NAME: ClassVar[str] = "SET_TARGETS"
     LENGTH: ClassVar[int | None] = None
     offsets_ticks: tuple[int, int, int] = (0, 0, 0)
-    max_step_ticks: int | None = None     # per 20 ms period; None: not sent; 0: no extra limit
+    max_step_ticks: int | None = None     # None: field not sent
+    rates_ticks_s: tuple[int, int, int] | None = None   # None: field not sent (rate 0)
 
     def __post_init__(self):
         object.__setattr__(self, "offsets_ticks", tuple(self.offsets_ticks))
@@ -374,6 +380,15 @@ class SetTargets(Message):
                              f"{len(self.offsets_ticks)}")
         for i, v in enumerate(self.offsets_ticks):
             _check_int(f"SET_TARGETS.offsets_ticks[{i}]", v, *_I16)
+        if self.rates_ticks_s is not None:
+            object.__setattr__(self, "rates_ticks_s", tuple(self.rates_ticks_s))
+            if len(self.rates_ticks_s) != SERVO_COUNT:
+                raise ValueError(f"SET_TARGETS.rates_ticks_s: expected {SERVO_COUNT} values, "
+                                 f"got {len(self.rates_ticks_s)}")
+            for i, v in enumerate(self.rates_ticks_s):
+                _check_int(f"SET_TARGETS.rates_ticks_s[{i}]", v, *_I16)
+            if self.max_step_ticks is None:
+                object.__setattr__(self, "max_step_ticks", 0)
         if self.max_step_ticks is not None:
             _check_int("SET_TARGETS.max_step_ticks", self.max_step_ticks, *_U16)
 
@@ -381,14 +396,17 @@ class SetTargets(Message):
         p = struct.pack("<3h", *self.offsets_ticks)
         if self.max_step_ticks is not None:
             p += struct.pack("<H", self.max_step_ticks)
+        if self.rates_ticks_s is not None:
+            p += struct.pack("<3h", *self.rates_ticks_s)
         return p
 
     @classmethod
     def from_payload(cls, payload: bytes) -> "SetTargets":
-        cls._check_length(payload, (6, 8))
+        cls._check_length(payload, (6, 8, 14))
         offsets = struct.unpack_from("<3h", payload)
-        step = struct.unpack_from("<H", payload, 6)[0] if len(payload) == 8 else None
-        return cls(offsets, step)
+        step = struct.unpack_from("<H", payload, 6)[0] if len(payload) >= 8 else None
+        rates = struct.unpack_from("<3h", payload, 8) if len(payload) == 14 else None
+        return cls(offsets, step, rates)
 
 
 @dataclass(frozen=True)

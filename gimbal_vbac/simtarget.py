@@ -40,6 +40,7 @@ __all__ = ["SimulatedFirmware", "FirmwareCounters", "SimTargetRunner", "PtySimTa
 
 FW_VERSION = (0, 1, 0)          # firmware version the shared vectors pin (PROTOCOL.md §8)
 PERIOD_MS = 20                  # servo frame: Timer1 overflow every 20 ms (PROTOCOL.md §5)
+RATE_CAP_MS = 60                # setpoint extrapolation stops 60 ms after it arrived (§4)
 EEPROM_SIZE = 1024              # ATmega32U4 EEPROM
 EEPROM_MAGIC = 0x4756           # 'GV' as u16, little-endian on the wire/in EEPROM: 56 47
 EEPROM_RECORD_VERSION = 1
@@ -131,6 +132,7 @@ class SimulatedFirmware:
         self._targets = list(self._pulses)
         self._at_limit = [False, False, False]
         self._max_step = 0
+        self._setpoint: Optional[tuple[tuple[int, ...], tuple[int, ...], int]] = None
         self.enabled = False
         self.failsafe = False
         self._active_action: Optional[int] = None
@@ -219,6 +221,9 @@ class SimulatedFirmware:
     def _period_update(self) -> None:
         if not self.enabled:
             return
+        if self._setpoint is not None:
+            offsets, rates, t_rx = self._setpoint
+            self._apply_setpoint(offsets, rates, min(self.now_ms - t_rx, RATE_CAP_MS))
         for i, cal in enumerate(self.calibrations):
             step = max(1, cal.max_speed_ticks_s * PERIOD_MS // 1000)
             if self.failsafe and self._active_action == P.FailsafeAction.HOME:
@@ -229,10 +234,20 @@ class SimulatedFirmware:
             self._pulses[i] += _clamp(d, -step, step)
 
     def _set_targets(self, targets) -> None:
-        """Targets from anything but SET_TARGETS: no at-limit, no per-setpoint max_step."""
+        """Targets from anything but SET_TARGETS: no at-limit, no max_step, no rate."""
         self._targets = list(targets)
         self._at_limit = [False, False, False]
         self._max_step = 0
+        self._setpoint = None
+
+    def _apply_setpoint(self, offsets, rates, dt_ms: int) -> None:
+        """target = clamp(centre + direction * (offset + trunc(rate * dt / 1000)))."""
+        for i, cal in enumerate(self.calibrations):
+            x = rates[i] * dt_ms
+            o = offsets[i] + (x // 1000 if x >= 0 else -(-x // 1000))   # C: towards zero
+            raw = cal.centre_ticks + cal.direction * o
+            self._targets[i] = _clamp(raw, cal.min_ticks, cal.max_ticks)
+            self._at_limit[i] = self._targets[i] != raw
 
     # ---- bytes ------------------------------------------------------------------------------
 
@@ -293,10 +308,9 @@ class SimulatedFirmware:
                 return nak(NakCode.STATE)
             if not in_order:
                 return b""          # stale setpoint: ignored (counted as out of order)
-            for i, (cal, off) in enumerate(zip(self.calibrations, msg.offsets_ticks)):
-                raw = cal.centre_ticks + cal.direction * off
-                self._targets[i] = _clamp(raw, cal.min_ticks, cal.max_ticks)
-                self._at_limit[i] = self._targets[i] != raw
+            rates = msg.rates_ticks_s or (0, 0, 0)
+            self._setpoint = (msg.offsets_ticks, rates, self.now_ms)
+            self._apply_setpoint(msg.offsets_ticks, rates, 0)
             self._max_step = msg.max_step_ticks or 0
             return b""
         if isinstance(msg, P.Enable):

@@ -81,6 +81,29 @@ def test_joint_to_offsets_per_protocol_section_3():
         joint_to_offsets_ticks([0.0, 0.0], servos)
 
 
+def test_joint_rates_to_ticks_per_second():
+    servos = (ServoConfig(us_per_deg=10.0), ServoConfig(zero_offset_deg=90.0, direction=-1),
+              ServoConfig(us_per_deg=11.5))
+    # rate = 2 * rate_deg_s * us_per_deg; no zero offset, no direction (the firmware's).
+    assert L.joint_rate_to_ticks_s(np.radians([100.0, -50.0, 2.0]), servos) == (2000, -1000, 46)
+    assert L.joint_rate_to_ticks_s(np.radians([1e4, 0, -1e4]), servos) == (32767, 0, -32768)
+
+
+async def test_setpoint_with_rate_is_extrapolated_by_the_firmware():
+    link = SerialLink(serial_cfg("sim://"), SERVOS)
+    await link.connect()
+    try:
+        fw = link.sim_firmware
+        await link.enable()
+        link.send_joint_targets(np.radians([0.0, 90.0, 0.0]), np.radians([50.0, 0.0, -50.0]))
+        # 50 deg/s = 1000 ticks/s: the target runs on for 60 ms at most, i.e. 60 ticks.
+        await wait_for(lambda: fw.pulses_ticks == (3060, 3000, 2940), what="extrapolated target")
+        await asyncio.sleep(0.1)
+        assert fw.pulses_ticks == (3060, 3000, 2940)
+    finally:
+        await link.close()
+
+
 def test_calibration_from_config_in_ticks():
     c = calibration_from_config(ServoConfig(min_pulse_us=650.25, max_pulse_us=2350, center_pulse_us=1480,
                                             direction=-1, us_per_deg=10, max_speed_deg_s=600))

@@ -128,6 +128,10 @@ def test_set_targets_literal_bytes():
     wire = cobs_encode(body + bytes((crc & 0xFF, crc >> 8))) + b"\x00"
     assert encode_frame(msg, 1) == wire
     assert P.SetTargets((1, 2, 3), 40).to_payload().hex(" ") == "01 00 02 00 03 00 28 00"
+    with_rate = P.SetTargets((1, 2, 3), None, (-1, 256, 0))     # rates need the max_step field
+    assert with_rate.max_step_ticks == 0
+    assert with_rate.to_payload().hex(" ") == "01 00 02 00 03 00 00 00 ff ff 00 01 00 00"
+    assert P.SetTargets.from_payload(with_rate.to_payload()) == with_rate
 
 
 def test_status_and_hello_reply_layout():
@@ -170,6 +174,7 @@ def test_vectors_cover_every_message_type():
 
 def test_round_trip_every_message():
     msgs = [P.Hello(7), P.SetTargets((-32768, 0, 32767)), P.SetTargets((1, 2, 3), 0),
+            P.SetTargets((1, 2, 3), 9, (-32768, 32767, 0)),
             P.Enable(), P.Disable(), P.Home(), P.SetCalibration(2, P.ServoCalibration()),
             P.SaveCalibration(), P.GetStatus(), P.Ping(b"\x00" * 8), P.ClearFailsafe(),
             P.SetFailsafe(60000, 2), P.Ack(3), P.HelloReply(), P.Status(), P.Pong(b"x"),
@@ -193,7 +198,7 @@ def test_precise_errors():
     assert str(exc.value) == "HELLO_REPLY: payload length 12, expected 36"
     with pytest.raises(ProtocolError) as exc:
         decode_message(Frame(0x02, 0, b"\x00" * 7))
-    assert str(exc.value) == "SET_TARGETS: payload length 7, expected 6 or 8"
+    assert str(exc.value) == "SET_TARGETS: payload length 7, expected 6, 8 or 14"
     with pytest.raises(ProtocolError) as exc:
         decode_message(Frame(0x09, 0, b"\x00" * 9))
     assert str(exc.value) == "PING: payload length 9, expected 0..8"

@@ -247,6 +247,43 @@ def test_vector_max_step():
     assert st_[160].pulses_ticks == (3383 - FULL, 2617 + FULL, 3383 - FULL)  # HOME: full speed
 
 
+def trunc_div(a: int, b: int) -> int:
+    """C integer division (towards zero), independently of the module's."""
+    q = abs(a) // abs(b)
+    return q if (a >= 0) == (b > 0) else -q
+
+
+def test_vector_rate_extrapolation():
+    st_ = dict(statuses("set_targets_rate_extrapolation"))
+    # SET_TARGETS at t_rx = 5: offsets (0, 0, 100), rates (1000, -1001, 500); servo 2 has
+    # direction -1. Target at a period end t: offset + trunc(rate * min(t - 5, 60) / 1000).
+    def target(t):
+        dt = min(t - 5, 60)
+        o = [off + trunc_div(r * dt, 1000) for off, r in zip((0, 0, 100), (1000, -1001, 500))]
+        return (3000 + o[0], 3000 + o[1], 3000 - o[2])
+    assert st_[6].pulses_ticks == (3000, 3000, 3000)
+    for t in (20, 40, 60, 80, 100):
+        assert st_[t].pulses_ticks == target(t // 20 * 20), t   # steps << 240: pulse = target
+    assert st_[20].pulses_ticks == (3015, 2985, 2893)           # trunc(-15.015) = -15
+    assert st_[100].pulses_ticks == (3060, 2940, 2870)          # capped at 60 ms
+    # In range at receipt (4790), clamped by the extrapolation at the 120 period (4809).
+    assert st_[102].at_limit == (False, False, False)
+    assert st_[121].at_limit == (True, False, False) and st_[121].pulses_ticks[0] == 3060 + FULL
+    # With max_step 10 the pulse moves 10 per period whatever the rate.
+    assert st_[160].pulses_ticks[:2] == (3300 - 20, 3000 + 20)
+    # The stale SET_TARGETS (a rate of 32767) was ignored; HOME ended the extrapolation.
+    assert st_[240].pulses_ticks == (3000, 3000, 3000) and st_[240].out_of_order == 1
+
+
+def test_vector_rate_stops_at_failsafe():
+    st_ = dict(statuses("rate_stops_at_failsafe_and_bad_lengths"))
+    # t_rx = 1, timeout 50: the 60 check latches before that update; periods 20 and 40 ran.
+    held = tuple(3000 + trunc_div(r * 39, 1000) for r in (-3000, 3000, 1000))
+    assert st_[100].pulses_ticks == held and st_[100].failsafe
+    assert st_[200].pulses_ticks == held
+    assert naks("rate_stops_at_failsafe_and_bad_lengths") == [(2, 2)] * 4
+
+
 def test_vector_clamp_and_at_limit():
     st_ = dict(statuses("clamp_at_limit_direction"))
     # servo 0: 3000 + 2000 -> 4800 (limit); servo 1: 3000 - 32768 -> 1200 (limit);

@@ -161,6 +161,34 @@ def scripts() -> list[dict]:
     s.send(160, GetStatus())
     out.append(s)
 
+    s = Script("set_targets_rate_extrapolation")
+    s.send(0, Hello(1), SetCalibration(2, cal(direction=-1)), Enable())
+    s.send(5, SetTargets((0, 0, 100), 0, (1000, -1001, 500)))
+    s.send(6, GetStatus())           # at receipt: offsets only
+    s.send(20, GetStatus())          # dt 15: +15, trunc(-15.015) = -15, trunc(7.5) = 7
+    s.send(40, GetStatus())          # dt 35
+    s.send(60, GetStatus())          # dt 55
+    s.send(80, GetStatus())          # dt 75 -> capped at 60
+    s.send(100, GetStatus())         # still capped
+    s.send(101, SetTargets((1790, 0, 0), 0, (1000, 0, 0)))   # target 4790, in range ...
+    s.send(102, GetStatus())
+    s.send(121, GetStatus())         # ... dt 19: 4809 -> clamped 4800, at limit
+    s.send(122, SetTargets((0, 0, 0), 10, (-2000, 2000, 0)))  # rate with max_step
+    s.send(160, GetStatus())
+    s.send(161, SetTargets((-300, 0, 0), 0, (32767, 0, 0)), seq=s.seq - 2)   # stale: ignored
+    s.send(162, Home(), seq=15)      # HOME (in order after 14): no rate any more
+    s.send(240, GetStatus())
+    out.append(s)
+
+    s = Script("rate_stops_at_failsafe_and_bad_lengths")
+    s.send(0, Hello(1), SetFailsafe(50, HOLD), Enable())
+    s.send(1, SetTargets((0, 0, 0), 0, (-3000, 3000, 1000)))
+    s.send(100, GetStatus())         # latched at the 60 check: the rate no longer moves targets
+    s.send(200, GetStatus())
+    s.send(201, raw(P.SetTargets.TYPE, b"\x00" * 10), raw(P.SetTargets.TYPE, b"\x00" * 12),
+           raw(P.SetTargets.TYPE, b"\x00" * 13), raw(P.SetTargets.TYPE, b"\x00" * 15))
+    out.append(s)
+
     s = Script("clamp_at_limit_direction")
     s.send(0, Hello(1), SetCalibration(2, cal(direction=-1)), Enable())
     s.send(1, SetTargets((2000, -32768, 500)))
@@ -380,6 +408,8 @@ def frames() -> list[dict]:
         ("HELLO v1", Hello(1), 0),
         ("SET_TARGETS", SetTargets((1000, -1000, 0)), 1),
         ("SET_TARGETS with max_step", SetTargets((-32768, 32767, 256), 40), 2),
+        ("SET_TARGETS with max_step and rate", SetTargets((100, -200, 0), 0, (12000, -32768, 7)),
+         2),
         ("ENABLE", P.Enable(), 3),
         ("DISABLE", P.Disable(), 4),
         ("HOME", P.Home(), 5),
