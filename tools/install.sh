@@ -219,7 +219,8 @@ do_install() {
     make_dir "$OPT" 0755
 
     # Configuration: the shipped default with the calibration next to it in /etc/gimbal-vbac.
-    if ((WITH_USER)); then CONF_MODE=0664; else CONF_MODE=0644; fi
+    # root:gimbal 0660 with the user (the UI writes it; it may hold telemetry.tcp_token).
+    if ((WITH_USER)); then CONF_MODE=0660; else CONF_MODE=0644; fi
     make_dir "$ETC" 0755
     if ((WITH_USER)) && [[ $(stat -c %G:%a "$ETC" 2>/dev/null) != "$SERVICE_USER:2775" ]]; then
         # The UI's settings screen replaces config.yaml atomically: it needs to write here.
