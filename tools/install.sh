@@ -110,8 +110,10 @@ record() {  # record KIND HASH ITEM (once per item)
     fi
 }
 
+declare -A DRY_MADE=()
 make_dir() {  # make_dir DIR MODE: create and record it if we are the one creating it
     local dir=$1 mode=$2
+    if [[ -n ${DRY_MADE[$dir]:-} ]]; then return 0; fi
     if [[ -d $dir ]]; then
         if [[ ${OLD_KIND[$dir]:-} == dir ]]; then record dir - "$dir"; fi
         return 0
@@ -119,6 +121,7 @@ make_dir() {  # make_dir DIR MODE: create and record it if we are the one creati
     # Parents first, so each directory we create is recorded (and removed on uninstall).
     make_dir "$(dirname "$dir")" 0755
     act "create $dir" install -d -m "$mode" "$dir"
+    if ((DRY)); then DRY_MADE[$dir]=1; fi
     record dir - "$dir"
 }
 
