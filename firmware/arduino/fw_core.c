@@ -61,6 +61,9 @@ size_t fw_cobs_encode(const uint8_t *in, size_t n, uint8_t *out)
             out[o++] = in[i];
             if (++code == 0xFF) { /* full 254-byte block: no implied zero follows */
                 out[code_at] = code;
+                if (i + 1 == n) {
+                    return o; /* canonical form: no code byte after a final full block */
+                }
                 code_at = o++;
                 code = 1;
             }
@@ -242,11 +245,51 @@ static uint16_t clamp_pulse(const fw_cal_t *cal, int32_t pulse)
     return (uint16_t)pulse;
 }
 
-/* ---- time, failsafe, slew ----------------------------------------------------------------- */
+/* ---- targets, time, failsafe, slew -------------------------------------------------------- */
 
-static void hold_targets(fw_core_t *c)
+/* Targets from anything but SET_TARGETS (ENABLE, HOME, CLEAR_FAILSAFE, failsafe trigger):
+ * no at-limit flags, no per-setpoint max_step, no extrapolation (§8). */
+static void set_targets_plain(fw_core_t *c, const uint16_t target[FW_SERVO_COUNT])
 {
-    memcpy(c->target, c->pulse, sizeof c->target);
+    memcpy(c->target, target, sizeof c->target);
+    c->at_limit = 0;
+    c->max_step = 0;
+    c->has_setpoint = 0;
+}
+
+static void targets_hold(fw_core_t *c)
+{
+    uint16_t t[FW_SERVO_COUNT];
+    memcpy(t, c->pulse, sizeof t); /* copy: set_targets_plain must not alias */
+    set_targets_plain(c, t);
+}
+
+static void targets_home(fw_core_t *c)
+{
+    uint16_t t[FW_SERVO_COUNT];
+    for (uint8_t i = 0; i < FW_SERVO_COUNT; ++i) {
+        t[i] = c->cal[i].centre_pulse;
+    }
+    set_targets_plain(c, t);
+}
+
+/* §8: target = clamp(centre + direction * (offset + trunc(rate * dt / 1000)), min, max), with
+ * dt = ms since the setpoint arrived, at most 60. 32-bit: |rate * dt| <= 32768 * 60. */
+static void apply_setpoint(fw_core_t *c, uint32_t dt_ms)
+{
+    if (dt_ms > FW_RATE_CAP_MS) {
+        dt_ms = FW_RATE_CAP_MS;
+    }
+    c->at_limit = 0;
+    for (uint8_t i = 0; i < FW_SERVO_COUNT; ++i) {
+        const fw_cal_t *cal = &c->cal[i];
+        int32_t o = (int32_t)c->sp_offset[i] + ((int32_t)c->sp_rate[i] * (int32_t)dt_ms) / 1000;
+        int32_t want = (int32_t)cal->centre_pulse + (int32_t)cal->direction * o;
+        c->target[i] = clamp_pulse(cal, want);
+        if (c->target[i] != want) {
+            c->at_limit |= (uint8_t)(1u << i);
+        }
+    }
 }
 
 /* §8: armed only while enabled; latches at now - last valid host frame >= timeout. */
@@ -256,33 +299,35 @@ static void failsafe_check(fw_core_t *c)
         return;
     }
     c->failsafe = 1;
-    switch (c->fs_action) {
-    case FW_FS_HOME:
-        for (uint8_t i = 0; i < FW_SERVO_COUNT; ++i) {
-            c->target[i] = c->cal[i].centre_pulse;
+    c->active_action = c->fs_action;
+    if (c->fs_action == FW_FS_HOME) {
+        targets_home(c); /* slews home at a quarter of max_speed, see period_update */
+    } else {
+        targets_hold(c); /* stop where the servos are */
+        if (c->fs_action == FW_FS_RELEASE) {
+            c->enabled = 0;
+            set_outputs(c, 0);
         }
-        break;
-    case FW_FS_RELEASE:
-        hold_targets(c);
-        c->enabled = 0;
-        set_outputs(c, 0);
-        break;
-    default: /* hold: stop where the servos are */
-        hold_targets(c);
-        break;
     }
 }
 
-/* §5/§8: the only place a commanded pulse changes; at most `step` ticks per period. */
+/* §5/§8: the only place a commanded pulse moves; at most `step` ticks per period, and only
+ * while enabled (a released servo keeps its commanded pulse). */
 static void period_update(fw_core_t *c)
 {
+    if (!c->enabled) {
+        return;
+    }
+    if (c->has_setpoint) {
+        apply_setpoint(c, c->now_ms - c->sp_t_rx_ms);
+    }
     for (uint8_t i = 0; i < FW_SERVO_COUNT; ++i) {
         /* ticks/s * 20 ms / 1000: 12000 ticks/s -> 240 ticks (120 us) per period */
         uint16_t step = (uint16_t)(((uint32_t)c->cal[i].max_speed * FW_PERIOD_MS) / 1000u);
         if (step < 1) {
             step = 1;
         }
-        if (c->failsafe && c->fs_action == FW_FS_HOME) {
+        if (c->failsafe && c->active_action == FW_FS_HOME) {
             step = (uint16_t)(step / 4u); /* failsafe home: quarter speed */
             if (step < 1) {
                 step = 1;
@@ -359,10 +404,11 @@ static void send_status(fw_core_t *c, uint8_t seq)
     send(c, FW_MSG_STATUS, seq, p, sizeof p);
 }
 
-/* §2: returns 1 if the frame is in order (or after losses), 0 if out of order. */
-static int track_seq(fw_core_t *c, uint8_t seq)
+/* §2: returns 1 if the frame is in order (or after losses), 0 if out of order. The first
+ * frame after reset and every HELLO are in order. */
+static int track_seq(fw_core_t *c, uint8_t type, uint8_t seq)
 {
-    if (!c->seq_valid) {
+    if (!c->seq_valid || type == FW_MSG_HELLO) {
         c->seq_valid = 1;
         c->last_seq = seq;
         return 1;
@@ -379,50 +425,61 @@ static int track_seq(fw_core_t *c, uint8_t seq)
     return 1;
 }
 
-static void handle_set_targets(fw_core_t *c, uint8_t seq, const uint8_t *p, uint8_t len,
-                               int in_order)
+/* Expected payload length per host type (§4); -1: variable, checked by the handler. */
+static int expected_len(uint8_t type)
 {
-    if (len != 6 && len != 8) {
-        send_nak(c, seq, FW_MSG_SET_TARGETS, FW_NAK_LENGTH);
-        return;
+    switch (type) {
+    case FW_MSG_SET_CALIBRATION:
+        return 10;
+    case FW_MSG_SET_FAILSAFE:
+        return 3;
+    case FW_MSG_HELLO:
+    case FW_MSG_SET_TARGETS:
+    case FW_MSG_PING:
+        return -1;
+    default:
+        return 0;
     }
-    if (!c->version_ok) {
-        send_nak(c, seq, FW_MSG_SET_TARGETS, FW_NAK_VERSION);
-        return;
+}
+
+static int length_ok(uint8_t type, uint8_t len)
+{
+    switch (type) {
+    case FW_MSG_HELLO:
+        return len >= 1; /* extra bytes ignored: a newer host still learns our version */
+    case FW_MSG_SET_TARGETS:
+        return len == 6 || len == 8 || len == 14;
+    case FW_MSG_PING:
+        return len <= 8;
+    default:
+        return len == expected_len(type);
     }
+}
+
+static void handle_set_targets(fw_core_t *c, const uint8_t *p, uint8_t len, int in_order)
+{
     if (!in_order) {
         return; /* stale setpoint: never overrides a newer one, not answered */
     }
-    if (!c->enabled || c->failsafe) {
-        send_nak(c, seq, FW_MSG_SET_TARGETS, FW_NAK_STATE);
-        return;
-    }
-    c->at_limit = 0;
+    c->has_setpoint = 1;
+    c->sp_t_rx_ms = c->now_ms;
     for (uint8_t i = 0; i < FW_SERVO_COUNT; ++i) {
-        const fw_cal_t *cal = &c->cal[i];
-        int32_t offset = (int16_t)get_u16(p + 2 * i);
-        int32_t want = (int32_t)cal->centre_pulse + (int32_t)cal->direction * offset;
-        c->target[i] = clamp_pulse(cal, want);
-        if (c->target[i] != want) {
-            c->at_limit |= (uint8_t)(1u << i);
-        }
+        c->sp_offset[i] = (int16_t)get_u16(p + 2 * i);
+        c->sp_rate[i] = (len == 14) ? (int16_t)get_u16(p + 8 + 2 * i) : 0;
     }
-    c->max_step = (len == 8) ? get_u16(p + 6) : 0;
+    apply_setpoint(c, 0);
+    c->max_step = (len >= 8) ? get_u16(p + 6) : 0;
 }
 
-static void handle_set_calibration(fw_core_t *c, uint8_t seq, const uint8_t *p, uint8_t len)
+/* Returns the NAK code, or 0 when accepted. */
+static uint8_t handle_set_calibration(fw_core_t *c, const uint8_t *p)
 {
-    if (len != 10) {
-        send_nak(c, seq, FW_MSG_SET_CALIBRATION, FW_NAK_LENGTH);
-        return;
-    }
     uint8_t servo = p[0];
     uint16_t min = get_u16(p + 1), max = get_u16(p + 3), centre = get_u16(p + 5);
     int8_t dir = (int8_t)p[7];
     uint16_t speed = get_u16(p + 8);
     if (servo >= FW_SERVO_COUNT || !cal_valid(min, max, centre, dir, speed)) {
-        send_nak(c, seq, FW_MSG_SET_CALIBRATION, FW_NAK_VALUE);
-        return;
+        return FW_NAK_VALUE;
     }
     fw_cal_t *cal = &c->cal[servo];
     cal->min_pulse = min;
@@ -430,10 +487,14 @@ static void handle_set_calibration(fw_core_t *c, uint8_t seq, const uint8_t *p, 
     cal->centre_pulse = centre;
     cal->direction = dir;
     cal->max_speed = speed;
-    /* §4: re-clamp into the new range */
+    /* §4: re-clamp the commanded pulse and the target into the new range */
     c->pulse[servo] = clamp_pulse(cal, c->pulse[servo]);
-    c->target[servo] = clamp_pulse(cal, c->target[servo]);
-    send_ack(c, seq, FW_MSG_SET_CALIBRATION);
+    uint16_t t = clamp_pulse(cal, c->target[servo]);
+    if (t != c->target[servo]) {
+        c->target[servo] = t;
+        c->at_limit |= (uint8_t)(1u << servo);
+    }
+    return 0;
 }
 
 static void handle_frame(fw_core_t *c, const uint8_t *body, uint8_t body_len)
@@ -441,115 +502,95 @@ static void handle_frame(fw_core_t *c, const uint8_t *body, uint8_t body_len)
     uint8_t type = body[0], seq = body[1];
     const uint8_t *p = body + 2;
     uint8_t len = (uint8_t)(body_len - 4u);
+    uint8_t nak = 0;
 
     c->last_host_ms = c->now_ms; /* §5: any valid frame restarts the silence timer */
-    if (type == FW_MSG_HELLO) {
-        c->seq_valid = 0; /* §4: HELLO resets the sequence tracking */
+    int in_order = track_seq(c, type, seq);
+
+    /* §4 check order: type, version, length, state, values */
+    if (type == 0 || type > FW_MSG_SET_FAILSAFE) {
+        send_nak(c, seq, type, FW_NAK_UNKNOWN_TYPE);
+        return;
     }
-    int in_order = track_seq(c, seq);
+    if (!c->version_ok &&
+        (type == FW_MSG_SET_TARGETS || type == FW_MSG_ENABLE || type == FW_MSG_HOME)) {
+        send_nak(c, seq, type, FW_NAK_VERSION);
+        return;
+    }
+    if (!length_ok(type, len)) {
+        send_nak(c, seq, type, FW_NAK_LENGTH);
+        return;
+    }
 
     switch (type) {
     case FW_MSG_HELLO:
-        if (len != 1) {
-            send_nak(c, seq, type, FW_NAK_LENGTH);
-            return;
-        }
         c->version_ok = (p[0] == FW_PROTOCOL_VERSION);
         send_hello_reply(c, seq);
         return;
     case FW_MSG_SET_TARGETS:
-        handle_set_targets(c, seq, p, len, in_order);
-        return;
-    case FW_MSG_SET_CALIBRATION:
-        handle_set_calibration(c, seq, p, len);
-        return;
-    case FW_MSG_PING:
-        if (len > 8) {
-            send_nak(c, seq, type, FW_NAK_LENGTH);
-            return;
+        if (!c->enabled || c->failsafe) {
+            send_nak(c, seq, type, FW_NAK_STATE);
+        } else {
+            handle_set_targets(c, p, len, in_order);
         }
-        send(c, FW_MSG_PONG, seq, p, len);
-        return;
-    case FW_MSG_SET_FAILSAFE:
-        if (len != 3) {
-            send_nak(c, seq, type, FW_NAK_LENGTH);
-            return;
-        }
-        if (!failsafe_valid(get_u16(p), p[2])) {
-            send_nak(c, seq, type, FW_NAK_VALUE);
-            return;
-        }
-        c->fs_timeout_ms = get_u16(p);
-        c->fs_action = p[2];
-        send_ack(c, seq, type);
-        return;
+        return; /* accepted setpoints are not answered */
     case FW_MSG_ENABLE:
-    case FW_MSG_DISABLE:
-    case FW_MSG_HOME:
-    case FW_MSG_SAVE_CALIBRATION:
-    case FW_MSG_GET_STATUS:
-    case FW_MSG_CLEAR_FAILSAFE:
-        if (len != 0) {
-            send_nak(c, seq, type, FW_NAK_LENGTH);
-            return;
+        if (c->failsafe) {
+            nak = FW_NAK_STATE;
+            break;
         }
+        /* §4: start from the last commanded pulse; nothing moves until a setpoint */
+        c->enabled = 1;
+        targets_hold(c);
+        set_outputs(c, 1);
         break;
-    default:
-        send_nak(c, seq, type, FW_NAK_UNKNOWN_TYPE);
-        return;
-    }
-
-    /* commands without payload */
-    switch (type) {
-    case FW_MSG_ENABLE:
-        if (!c->version_ok) {
-            send_nak(c, seq, type, FW_NAK_VERSION);
-        } else if (c->failsafe) {
-            send_nak(c, seq, type, FW_NAK_STATE);
-        } else {
-            /* §4: start from the last commanded pulse; nothing moves until a setpoint */
-            c->enabled = 1;
-            hold_targets(c);
-            set_outputs(c, 1);
-            send_ack(c, seq, type);
-        }
-        return;
     case FW_MSG_DISABLE:
-        c->enabled = 0;
+        c->enabled = 0; /* the commanded pulse is kept */
         set_outputs(c, 0);
-        send_ack(c, seq, type);
-        return;
+        break;
     case FW_MSG_HOME:
-        if (!c->version_ok) {
-            send_nak(c, seq, type, FW_NAK_VERSION);
-        } else if (!c->enabled || c->failsafe) {
-            send_nak(c, seq, type, FW_NAK_STATE);
-        } else {
-            for (uint8_t i = 0; i < FW_SERVO_COUNT; ++i) {
-                c->target[i] = c->cal[i].centre_pulse;
-            }
-            c->at_limit = 0;
-            send_ack(c, seq, type);
+        if (!c->enabled || c->failsafe) {
+            nak = FW_NAK_STATE;
+            break;
         }
-        return;
+        targets_home(c);
+        break;
+    case FW_MSG_SET_CALIBRATION:
+        nak = handle_set_calibration(c, p);
+        break;
     case FW_MSG_SAVE_CALIBRATION:
         if (save_record(c) != 0) {
-            send_nak(c, seq, type, FW_NAK_EEPROM);
-        } else {
-            send_ack(c, seq, type);
+            nak = FW_NAK_EEPROM;
+            break;
         }
-        return;
+        c->cal_from_eeprom = 1;
+        break;
     case FW_MSG_GET_STATUS:
         send_status(c, seq);
+        return;
+    case FW_MSG_PING:
+        send(c, FW_MSG_PONG, seq, p, len);
         return;
     case FW_MSG_CLEAR_FAILSAFE:
         /* §5: continue from where the servos are, never towards an old target */
         c->failsafe = 0;
-        hold_targets(c);
-        send_ack(c, seq, type);
-        return;
+        targets_hold(c);
+        break;
+    case FW_MSG_SET_FAILSAFE:
+        if (!failsafe_valid(get_u16(p), p[2])) {
+            nak = FW_NAK_VALUE;
+            break;
+        }
+        c->fs_timeout_ms = get_u16(p);
+        c->fs_action = p[2];
+        break;
     default:
-        return;
+        break;
+    }
+    if (nak) {
+        send_nak(c, seq, type, nak);
+    } else {
+        send_ack(c, seq, type);
     }
 }
 
@@ -557,13 +598,6 @@ static void handle_frame(fw_core_t *c, const uint8_t *body, uint8_t body_len)
 static void end_of_frame(fw_core_t *c)
 {
     uint8_t body[FW_WIRE_MAX];
-    if (c->rx_overflow) {
-        inc_sat(&c->framing_errors);
-        return;
-    }
-    if (c->rx_len == 0) {
-        return; /* §1: a lone 0x00 is a flush, not an error */
-    }
     int n = fw_cobs_decode(c->rx, c->rx_len, body);
     if (n < (int)FW_BODY_MIN || n > (int)FW_BODY_MAX) {
         inc_sat(&c->framing_errors);
@@ -582,13 +616,20 @@ void fw_rx(fw_core_t *c, const uint8_t *data, size_t n)
     for (size_t i = 0; i < n; ++i) {
         uint8_t b = data[i];
         if (b == 0) {
-            end_of_frame(c);
+            if (!c->rx_discard && c->rx_len > 0) {
+                end_of_frame(c); /* a lone 0x00 is a flush, not an error (§1) */
+            }
             c->rx_len = 0;
-            c->rx_overflow = 0;
+            c->rx_discard = 0;
+        } else if (c->rx_discard) {
+            continue;
         } else if (c->rx_len < FW_WIRE_MAX - 1u) {
             c->rx[c->rx_len++] = b;
         } else {
-            c->rx_overflow = 1; /* longer than any valid frame: resync on the next 0x00 */
+            /* §1: a 42nd byte without delimiter is one framing error; resync on the next 0x00 */
+            inc_sat(&c->framing_errors);
+            c->rx_len = 0;
+            c->rx_discard = 1;
         }
     }
 }
@@ -600,7 +641,7 @@ void fw_init(fw_core_t *c, const fw_hal_t *hal)
     memset(c, 0, sizeof *c);
     c->hal = hal;
     c->next_period_ms = FW_PERIOD_MS;
-    c->version_ok = 1;
+    c->version_ok = 1; /* §4: usable after reset without a HELLO */
     load_record(c);
     for (uint8_t i = 0; i < FW_SERVO_COUNT; ++i) {
         c->pulse[i] = c->cal[i].centre_pulse;

@@ -93,6 +93,7 @@ enum { FW_FS_HOLD = 0, FW_FS_HOME = 1, FW_FS_RELEASE = 2 };
 #define FW_DEFAULT_MAX 4800u        /* 2400 us */
 #define FW_DEFAULT_MAX_SPEED 12000u /* ticks/s = 6000 us/s */
 #define FW_DEFAULT_TIMEOUT_MS 250u
+#define FW_RATE_CAP_MS 60u /* SET_TARGETS rates extrapolate for at most 60 ms (§4) */
 #define FW_TIMEOUT_MIN_MS 20u
 #define FW_TIMEOUT_MAX_MS 60000u
 
@@ -140,7 +141,7 @@ typedef struct {
     /* receiver */
     uint8_t rx[FW_WIRE_MAX]; /* COBS bytes of the frame being received */
     uint8_t rx_len;
-    uint8_t rx_overflow; /* frame too long: discard until the next 0x00 */
+    uint8_t rx_discard; /* frame too long (counted): discard up to the next 0x00 */
 
     /* configuration (persisted by SAVE_CALIBRATION) */
     fw_cal_t cal[FW_SERVO_COUNT];
@@ -150,7 +151,8 @@ typedef struct {
 
     /* state */
     uint8_t enabled;
-    uint8_t failsafe; /* latched until CLEAR_FAILSAFE */
+    uint8_t failsafe;      /* latched until CLEAR_FAILSAFE */
+    uint8_t active_action; /* the failsafe action in force when it triggered */
     uint8_t version_ok;
     uint8_t seq_valid; /* 0: the next host frame is taken as in order (§2) */
     uint8_t last_seq;
@@ -158,6 +160,12 @@ typedef struct {
     uint16_t pulse[FW_SERVO_COUNT];  /* commanded, ticks */
     uint16_t target[FW_SERVO_COUNT]; /* ticks, always within [min, max] */
     uint16_t max_step;               /* ticks per period from the last SET_TARGETS, 0 = none */
+    /* the last accepted SET_TARGETS while it defines the targets (§8): offsets and rates
+     * before direction (ticks, ticks/s) and its arrival time (ms) for the extrapolation */
+    uint8_t has_setpoint;
+    int16_t sp_offset[FW_SERVO_COUNT];
+    int16_t sp_rate[FW_SERVO_COUNT];
+    uint32_t sp_t_rx_ms;
     uint32_t last_host_ms;           /* time of the last valid host frame */
 
     /* counters, saturating at 0xFFFF (§4) */

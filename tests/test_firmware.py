@@ -1,0 +1,432 @@
+"""Servo firmware tests: the C core against the shared vectors, the AVR build, and the real
+firmware in simavr behind a pty (firmware-in-the-loop).
+
+Needs gcc/g++ (host tests), gcc-avr + avr-libc + binutils-avr + arduino-core-avr (AVR build),
+libsimavr-dev + libelf-dev (FIL). With CI=true a missing tool fails the test; locally it is
+skipped with the reason. Build outputs go to firmware/arduino/build/.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import select
+import shutil
+import subprocess
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+from gimbal_vbac import protocol as P
+
+ROOT = Path(__file__).resolve().parents[1]
+FW = ROOT / "firmware" / "arduino"
+BUILD = FW / "build"
+VECTORS = ROOT / "tests" / "vectors" / "protocol_vectors.json"
+ARDUINO_CORE = Path("/usr/share/arduino/hardware/arduino/avr/cores/arduino/Arduino.h")
+
+APT_HINT = ("apt-get install -y --no-install-recommends gcc-avr avr-libc binutils-avr "
+            "arduino-core-avr libsimavr-dev libelf-dev pkg-config")
+
+# ATmega32U4: 32 KiB flash of which the Caterina bootloader keeps 4 KiB (boards.txt
+# micro.upload.maximum_size = 28672), 2.5 KiB RAM. Issue 4 budget: flash <= 60 %, RAM <= 50 %.
+FLASH_BYTES = 28672
+RAM_BYTES = 2560
+FLASH_BUDGET = 0.60
+RAM_BUDGET = 0.50
+
+CYCLES_PER_TICK = 8          # 16 MHz CPU cycles per 0.5 us Timer1 tick
+CYCLES_PER_US = 16
+DEFAULT_STEP_TICKS = 240     # 12000 ticks/s * 20 ms: the default slew step per period
+
+
+def _require(what: str, missing: list[str]) -> None:
+    if not missing:
+        return
+    msg = f"{what} needs {', '.join(missing)} ({APT_HINT})"
+    if os.environ.get("CI") == "true":
+        pytest.fail(msg)
+    pytest.skip(msg)
+
+
+def _missing_host() -> list[str]:
+    return [t for t in ("make", "gcc", "g++") if shutil.which(t) is None]
+
+
+def _missing_avr() -> list[str]:
+    out = [t for t in ("make", "avr-gcc", "avr-g++", "avr-gcc-ar", "avr-objcopy", "avr-size")
+           if shutil.which(t) is None]
+    if not Path("/usr/lib/avr/include/avr/io.h").exists():
+        out.append("avr-libc")
+    if not ARDUINO_CORE.exists():
+        out.append("arduino-core-avr")
+    return out
+
+
+def _missing_sim() -> list[str]:
+    out = _missing_avr() + [t for t in ("gcc",) if shutil.which(t) is None]
+    if not Path("/usr/include/simavr/sim_avr.h").exists() or \
+            not Path("/usr/include/simavr/parts/uart_pty.h").exists():
+        out.append("libsimavr-dev")
+    if not Path("/usr/include/libelf.h").exists() and not Path("/usr/include/gelf.h").exists():
+        out.append("libelf-dev")
+    return out
+
+
+def _make(*targets: str) -> str:
+    jobs = str(os.cpu_count() or 2)
+    r = subprocess.run(["make", "-C", str(FW), "-j", jobs, *targets], capture_output=True,
+                       text=True, timeout=300)
+    if r.returncode != 0:
+        pytest.fail(f"make {' '.join(targets)} failed (exit {r.returncode}):\n"
+                    f"{r.stdout[-3000:]}\n{r.stderr[-3000:]}")
+    return r.stdout
+
+
+# ---- (1) the C core replays the shared vectors ------------------------------------------------
+
+def vectors_to_lines(vectors: dict) -> str:
+    """The JSON vectors in host_vectors.c's line format (see its header); '-' = empty hex."""
+    def h(s: str) -> str:
+        return s if s else "-"
+
+    def name(s: str) -> str:
+        return re.sub(r"\s+", "_", s.strip()) or "-"
+
+    out = []
+    for e in vectors["crc"]:
+        out.append(f"crc {h(e['data'])} {e['crc']}")
+    for e in vectors["cobs"]:
+        out.append(f"cobs {h(e['decoded'])} {h(e['encoded'])}")
+    for e in vectors["frames"]:
+        out.append(f"frame {name(e['name'])} {e['type']} {e['seq']} {h(e['payload'])} "
+                   f"{e['wire']}")
+    for s in vectors["scripts"]:
+        out.append(f"script {name(s['name'])}")
+        out.append(f"eeprom {s['eeprom']}")
+        for st in s["steps"]:
+            if st.get("reset"):
+                out.append("reset")
+            else:
+                out.append(f"step {st['t_ms']} {h(st['host'])} {h(st['expect'])}")
+        out.append("end")
+    return "\n".join(out) + "\n"
+
+
+@pytest.fixture(scope="module")
+def host_vectors_bin() -> Path:
+    _require("the host build of the firmware core", _missing_host())
+    _make("host-test")
+    return BUILD / "host_vectors"
+
+
+def test_core_replays_shared_vectors(host_vectors_bin: Path, tmp_path: Path):
+    vectors = json.loads(VECTORS.read_text())
+    assert vectors["protocol_version"] == P.PROTOCOL_VERSION
+    header = (FW / "fw_core.h").read_text()
+    assert re.search(rf"#define FW_PROTOCOL_VERSION {P.PROTOCOL_VERSION}u", header)
+    lines = tmp_path / "vectors.txt"
+    lines.write_text(vectors_to_lines(vectors))
+    r = subprocess.run([str(host_vectors_bin), str(lines)], capture_output=True, text=True,
+                       timeout=60)
+    n = len(vectors["crc"]) + len(vectors["cobs"]) + len(vectors["frames"]) + \
+        len(vectors["scripts"])
+    summary = r.stdout.strip().splitlines()[-1] if r.stdout.strip() else ""
+    assert r.returncode == 0 and summary == f"{n} passed, 0 failed", \
+        f"C core vs shared vectors:\n{r.stdout[-6000:]}\n{r.stderr[-3000:]}"
+
+
+def test_vector_replayer_reports_a_mismatch(host_vectors_bin: Path, tmp_path: Path):
+    """The replayer is not a rubber stamp: a corrupted expectation fails, with the bytes shown."""
+    vectors = json.loads(VECTORS.read_text())
+    script = next(s for s in vectors["scripts"] if s["name"] == "handshake")
+    step = next(st for st in script["steps"] if st.get("expect"))
+    step["expect"] = step["expect"][:-4] + ("00" if step["expect"][-4:-2] != "00" else "11") + "00"
+    lines = tmp_path / "bad.txt"
+    lines.write_text(vectors_to_lines({"crc": [], "cobs": [], "frames": [], "scripts": [script]}))
+    r = subprocess.run([str(host_vectors_bin), str(lines)], capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 1
+    assert "0 passed, 1 failed" in r.stdout and "expected" in r.stdout and "got" in r.stdout
+
+
+# ---- (2) the AVR build fits ------------------------------------------------------------------
+
+def _avr_size(elf: Path) -> tuple[int, int]:
+    """(flash, static RAM) bytes: flash = .text + .data, RAM = .data + .bss + .noinit."""
+    out = subprocess.run(["avr-size", "-A", str(elf)], capture_output=True, text=True,
+                         check=True).stdout
+    sec = {}
+    for line in out.splitlines():
+        parts = line.split()
+        if len(parts) >= 2 and parts[0].startswith(".") and parts[1].isdigit():
+            sec[parts[0]] = int(parts[1])
+    flash = sec.get(".text", 0) + sec.get(".data", 0)
+    ram = sec.get(".data", 0) + sec.get(".bss", 0) + sec.get(".noinit", 0)
+    return flash, ram
+
+
+@pytest.fixture(scope="module")
+def avr_builds() -> dict[str, Path]:
+    _require("the AVR firmware build", _missing_avr())
+    _make("all", "uart")
+    return {"usb": BUILD / "gimbal_fw.elf", "uart": BUILD / "gimbal_fw_uart.elf"}
+
+
+def test_avr_build_fits_atmega32u4(avr_builds: dict[str, Path], capsys):
+    assert (BUILD / "gimbal_fw.hex").stat().st_size > 0
+    for variant, elf in avr_builds.items():
+        info = subprocess.run(["avr-readelf", "-h", str(elf)], capture_output=True, text=True)
+        assert "Atmel AVR" in info.stdout or info.returncode != 0   # readelf may be absent
+        flash, ram = _avr_size(elf)
+        with capsys.disabled():
+            print(f"\n[firmware {variant}] atmega32u4: flash {flash} B "
+                  f"({100 * flash / FLASH_BYTES:.1f} % of {FLASH_BYTES}), static RAM {ram} B "
+                  f"({100 * ram / RAM_BYTES:.1f} % of {RAM_BYTES})")
+        assert flash <= FLASH_BUDGET * FLASH_BYTES, f"{variant}: flash {flash} B over budget"
+        assert ram <= RAM_BUDGET * RAM_BYTES, f"{variant}: RAM {ram} B over budget"
+    # the USB build really is the Arduino core's CDC stack, the UART build is not
+    syms = subprocess.run(["avr-nm", str(avr_builds["usb"])], capture_output=True,
+                          text=True).stdout
+    assert "Serial" in syms and "USB" in syms
+
+
+# ---- (3) firmware-in-the-loop in simavr ------------------------------------------------------
+
+@dataclass
+class PulseEvent:
+    ch: int
+    width_cycles: int | None      # None: the output stopped ("off")
+    t_ms: float
+
+
+class Harness:
+    """build/harness running the UART firmware; collects the pin measurements it prints."""
+
+    def __init__(self, elf: Path):
+        self.proc = subprocess.Popen([str(BUILD / "harness"), str(elf)], stdout=subprocess.PIPE,
+                                     stderr=subprocess.STDOUT, text=True, bufsize=1)
+        self.pty = None
+        self.events: list[PulseEvent] = []
+        self.lines: list[str] = []
+        self._lock = threading.Lock()
+        deadline = time.monotonic() + 10.0
+        while time.monotonic() < deadline:
+            line = self.proc.stdout.readline()
+            if not line:
+                break
+            self.lines.append(line.rstrip())
+            if line.startswith("pty "):
+                self.pty = line.split()[1]
+                break
+        if self.pty is None:
+            self.stop()
+            pytest.fail("simavr harness printed no pty:\n" + "\n".join(self.lines))
+        self._thread = threading.Thread(target=self._read, daemon=True)
+        self._thread.start()
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            line = line.rstrip()
+            with self._lock:
+                self.lines.append(line)
+                f = line.split()
+                if f[:1] == ["pulse"] and len(f) >= 4:
+                    if f[2] == "off":
+                        self.events.append(PulseEvent(int(f[1]), None, float(f[3])))
+                    else:
+                        self.events.append(PulseEvent(int(f[1]), int(f[2]), float(f[4])))
+
+    def pulses(self, ch: int) -> list[PulseEvent]:
+        with self._lock:
+            return [e for e in self.events if e.ch == ch]
+
+    def last_width(self, ch: int) -> int | None:
+        ev = self.pulses(ch)
+        return ev[-1].width_cycles if ev else None
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+
+
+class RawLink:
+    """Minimal request/reply client on gimbal_vbac.protocol (the FIL test drives bytes)."""
+
+    def __init__(self, path: str):
+        import serial    # pyserial, a package dependency
+        self.port = serial.Serial(path, 115200, timeout=0, exclusive=True)
+        self.decoder = P.FrameDecoder()
+        self.seq = 0
+        self.inbox: list[tuple[P.Frame, float]] = []
+
+    def send(self, msg: P.Message) -> int:
+        seq = self.seq
+        self.seq = (self.seq + 1) & 0xFF
+        self.port.write(P.encode_frame(msg, seq))
+        return seq
+
+    def _pump(self, timeout: float) -> None:
+        r, _, _ = select.select([self.port.fileno()], [], [], timeout)
+        if r:
+            data = self.port.read(4096)
+            now = time.monotonic()
+            for item in self.decoder.feed(data):
+                if isinstance(item, P.Frame):
+                    self.inbox.append((item, now))
+
+    def request(self, msg: P.Message, timeout: float = 1.0) -> P.Message:
+        seq = self.send(msg)
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            for i, (fr, _) in enumerate(self.inbox):
+                if fr.seq == seq:
+                    del self.inbox[i]
+                    return P.decode_message(fr)
+            self._pump(min(0.05, max(0.0, deadline - time.monotonic())))
+        raise AssertionError(f"no reply to {msg!r} (seq {seq}) within {timeout} s")
+
+    def drain(self) -> list[P.Message]:
+        self._pump(0.0)
+        out = [P.decode_message(fr) for fr, _ in self.inbox]
+        self.inbox.clear()
+        return out
+
+    def close(self) -> None:
+        self.port.close()
+
+
+def _status(link: RawLink) -> P.Status:
+    st = link.request(P.GetStatus())
+    assert isinstance(st, P.Status), st
+    return st
+
+
+def _stream(link: RawLink, offsets, duration_s: float, period_s: float = 0.02) -> list[P.Message]:
+    """Send SET_TARGETS at ~50 Hz for duration_s; return any replies (NAKs) that came back."""
+    replies = []
+    end = time.monotonic() + duration_s
+    while time.monotonic() < end:
+        link.send(P.SetTargets(tuple(offsets)))
+        time.sleep(period_s)
+        replies += link.drain()
+    return replies
+
+
+def _wait_width(h: Harness, ch: int, cycles: int, timeout: float = 2.0) -> int:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        w = h.last_width(ch)
+        if w is not None and abs(w - cycles) <= CYCLES_PER_US:
+            return w
+        time.sleep(0.02)
+    raise AssertionError(f"pin {ch}: width {h.last_width(ch)} cycles, expected {cycles} "
+                         f"+- {CYCLES_PER_US}; events {h.pulses(ch)[-5:]}")
+
+
+@pytest.fixture
+def harness(avr_builds):
+    _require("the firmware-in-the-loop test", _missing_sim())
+    _make("sim")
+    h = Harness(avr_builds["uart"])
+    yield h
+    h.stop()
+
+
+def test_firmware_in_the_loop(harness: Harness):
+    """Handshake, enable, slew-limited streaming measured on the OC1A/B/C pins, failsafe after
+    host silence (latched), clear without jump, release failsafe stops the pulses."""
+    link = RawLink(harness.pty)
+    try:
+        link.port.write(b"\x00")                     # flush, as the host link does
+        hello = link.request(P.Hello(P.PROTOCOL_VERSION), timeout=2.0)
+        assert isinstance(hello, P.HelloReply), hello
+        assert hello.protocol_version == P.PROTOCOL_VERSION and hello.servo_count == 3
+        assert hello.fw_version == (0, 1, 0)
+        assert hello.calibrations == (P.DEFAULT_CALIBRATION,) * 3 and hello.flags == 0
+
+        st = _status(link)
+        assert st.pulses_ticks == (3000, 3000, 3000) and not st.flags & P.STATUS_ENABLED
+        time.sleep(0.1)
+        assert all(not harness.pulses(ch) for ch in range(3)), "pulses before ENABLE"
+
+        assert link.request(P.Enable()) == P.Ack(P.Enable.TYPE)
+        for ch in range(3):           # ENABLE starts from the commanded (centre) pulse
+            _wait_width(harness, ch, 3000 * CYCLES_PER_TICK)
+
+        # Stream setpoints; the pins must move at most one slew step per period.
+        offsets = (1000, -600, 200)
+        targets = tuple(3000 + o for o in offsets)
+        assert not _stream(link, offsets, 0.6)
+        st = _status(link)
+        assert st.pulses_ticks == targets and st.flags & P.STATUS_ENABLED
+        assert st.crc_errors == st.framing_errors == st.dropped == st.out_of_order == 0
+        for ch, t in enumerate(targets):
+            w = _wait_width(harness, ch, t * CYCLES_PER_TICK)
+            print(f"pin {ch}: measured {w / CYCLES_PER_US:.4f} us for {t / 2:.1f} us commanded")
+        for ch in range(3):
+            ws = [e.width_cycles for e in harness.pulses(ch)]
+            steps = [abs(b - a) for a, b in zip(ws, ws[1:])]
+            assert max(steps, default=0) <= DEFAULT_STEP_TICKS * CYCLES_PER_TICK + 4, \
+                f"pin {ch} jumped: widths {ws}"
+        assert len(harness.pulses(0)) >= 1000 // DEFAULT_STEP_TICKS   # it took several periods
+
+        # Host silence: 200 ms is within the 250 ms timeout, 320 ms is not.
+        time.sleep(0.2)
+        st = _status(link)
+        assert not st.flags & P.STATUS_FAILSAFE, "failsafe before the 250 ms timeout"
+        held = st.pulses_ticks
+        time.sleep(0.32)
+        st = _status(link)
+        assert st.flags & P.STATUS_FAILSAFE and st.flags & P.STATUS_ENABLED   # hold: enabled
+        assert st.pulses_ticks == held
+        # Latched: setpoints are refused until CLEAR_FAILSAFE, also after traffic resumes.
+        nak = link.request(P.SetTargets((-1000, 0, 0)))
+        assert nak == P.Nak(P.SetTargets.TYPE, P.NakCode.STATE)
+        assert _status(link).flags & P.STATUS_FAILSAFE
+        assert all(abs(harness.last_width(ch) - p * CYCLES_PER_TICK) <= CYCLES_PER_US
+                   for ch, p in enumerate(held))
+
+        # Clear: continues from the held pulses, slew-limited, towards the new setpoint.
+        n_before = len(harness.pulses(0))
+        assert link.request(P.ClearFailsafe()) == P.Ack(P.ClearFailsafe.TYPE)
+        assert not _status(link).flags & P.STATUS_FAILSAFE
+        assert not _stream(link, (-1000, -600, 200), 0.8)
+        ws = [held[0] * CYCLES_PER_TICK] + [e.width_cycles for e in harness.pulses(0)[n_before:]]
+        steps = [abs(b - a) for a, b in zip(ws, ws[1:])]
+        assert max(steps) <= DEFAULT_STEP_TICKS * CYCLES_PER_TICK + 4, f"jump after clear: {ws}"
+        _wait_width(harness, 0, 2000 * CYCLES_PER_TICK)
+
+        # Release failsafe: 100 ms of silence stops the pulses (and disables).
+        assert link.request(P.SetFailsafe(100, P.FailsafeAction.RELEASE)) == \
+            P.Ack(P.SetFailsafe.TYPE)
+        time.sleep(0.25)
+        deadline = time.monotonic() + 1.0
+        while time.monotonic() < deadline and \
+                not all(harness.pulses(ch) and harness.pulses(ch)[-1].width_cycles is None
+                        for ch in range(3)):
+            time.sleep(0.02)
+        assert all(harness.pulses(ch)[-1].width_cycles is None for ch in range(3)), \
+            "pulses still running after a release failsafe"
+        st = _status(link)
+        assert st.flags & P.STATUS_FAILSAFE and not st.flags & P.STATUS_ENABLED
+        assert link.request(P.Enable()) == P.Nak(P.Enable.TYPE, P.NakCode.STATE)
+
+        # Every pulse ever measured was a whole pulse inside the default calibration range.
+        for ch in range(3):
+            for e in harness.pulses(ch):
+                if e.width_cycles is not None:
+                    assert 1200 * CYCLES_PER_TICK - 16 <= e.width_cycles <= \
+                        4800 * CYCLES_PER_TICK + 16, e
+    finally:
+        link.close()
+    assert harness.proc.poll() is None, "harness exited:\n" + "\n".join(harness.lines[-20:])
