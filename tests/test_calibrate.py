@@ -313,3 +313,40 @@ def test_failed_read_back_keeps_the_old_file(views, tmp_path, capsys, monkeypatc
     assert rc == 1 and "does not load back" in capsys.readouterr().err
     assert out.read_text() == "previous calibration\n"
     assert [p.name for p in tmp_path.iterdir()] == ["camera.yaml"], "temp file cleaned up"
+
+
+def test_live_camera_path_with_a_fake_capture(views, tmp_path, capsys, monkeypatch):
+    """The thin --camera loop against a stand-in for cv2.VideoCapture: every frame shown twice
+    (the second is a duplicate), colour frames, stops once --views views are accepted."""
+    frames = [cv2.cvtColor(cv2.imread(str(p), cv2.IMREAD_GRAYSCALE), cv2.COLOR_GRAY2BGR)
+              for p in sorted(views.glob("view*.png")) for _ in range(2)]
+
+    class FakeCapture:
+        def __init__(self, device, api):
+            assert (device, api) == (0, cv2.CAP_V4L2)
+            self.props = {}
+
+        def isOpened(self):
+            return True
+
+        def set(self, prop, value):
+            self.props[prop] = value
+            return True
+
+        def read(self):
+            return (True, frames.pop(0)) if frames else (False, None)
+
+        def release(self):
+            pass
+
+    monkeypatch.setattr(cal.cv2, "VideoCapture", FakeCapture)
+    saved = tmp_path / "saved"
+    saved.mkdir()
+    out = tmp_path / "camera.yaml"
+    rc = cli("--pattern", "9x6", "--square", "0.025", "--camera", "0", "--size", "640x480",
+             "--views", "12", "--save-dir", str(saved), "--output", str(out))
+    text = capsys.readouterr().out
+    assert rc == 0, text
+    assert "views: 12 accepted" in text
+    assert len(list(saved.glob("*.png"))) == 12
+    assert load(out)[2] == (W, H)
