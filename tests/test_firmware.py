@@ -154,6 +154,16 @@ def test_vector_replayer_reports_a_mismatch(host_vectors_bin: Path, tmp_path: Pa
     assert "0 passed, 1 failed" in r.stdout and "expected" in r.stdout and "got" in r.stdout
 
 
+def test_core_survives_corrupt_input(host_vectors_bin: Path):
+    """Bounded fuzz loop under ASan/UBSan (test/fuzz_core.c): no crash, no hang, and nothing
+    rejected by an independent decoder (framing, length, CRC) ever changes a setpoint."""
+    for seed in (1, 2):
+        r = subprocess.run([str(BUILD / "fuzz_core"), "30000", str(seed)], capture_output=True,
+                           text=True, timeout=120)
+        assert r.returncode == 0 and r.stdout.rstrip().endswith(": ok"), \
+            f"fuzz seed {seed}:\n{r.stdout[-3000:]}\n{r.stderr[-3000:]}"
+
+
 # ---- (2) the AVR build fits ------------------------------------------------------------------
 
 def _avr_size(elf: Path) -> tuple[int, int]:

@@ -4,15 +4,17 @@
 #
 #   make                  USB CDC firmware for the Micro: build/gimbal_fw.hex (prints size)
 #   make uart             USART1 variant for simavr: build/gimbal_fw_uart.elf
-#   make host-test        host build of fw_core + vector replayer: build/host_vectors
-#                         (gcc, -Werror, ASan/UBSan); run it on a converted vector file with
-#                         `build/host_vectors FILE` (tests/test_firmware.py does this)
+#   make host-test        host builds of fw_core with gcc -Werror, ASan/UBSan: the vector
+#                         replayer build/host_vectors (run on a converted vector file:
+#                         `build/host_vectors FILE`, as tests/test_firmware.py does) and the
+#                         fuzz loop build/fuzz_core
+#   make test             host-test, then run both (needs python3 for the JSON conversion)
 #   make sim              simavr harness: build/harness
 #   make flash PORT=/dev/ttyACM0   flash over the Caterina bootloader (avr109), see README.md
 #   make size             flash/RAM use of both AVR builds
 #   make clean
 #
-# `make test` and `make upload` are aliases of host-test and flash.
+# `make upload` is an alias of flash.
 
 BUILD := build
 MCU := atmega32u4
@@ -133,8 +135,21 @@ $(BUILD)/host_vectors: test/host_vectors.c fw_core.c fw_core.h
 	@# the core must also be valid C++ (it is "plain C++ with no Arduino headers" for the IDE)
 	$(HOST_CXX) -x c++ -std=c++11 -Wall -Wextra -Werror -fsyntax-only fw_core.c
 
-host-test: $(BUILD)/host_vectors
+$(BUILD)/fuzz_core: test/fuzz_core.c fw_core.c fw_core.h
+	@mkdir -p $(@D)
+	$(HOST_CC) -std=c99 -pedantic $(HOST_FLAGS) -o $@ test/fuzz_core.c fw_core.c
+
+host-test: $(BUILD)/host_vectors $(BUILD)/fuzz_core
+
+# Build and run the host tests: the shared vectors (converted from JSON by the same function
+# tests/test_firmware.py uses) and the bounded fuzz loop, all under ASan/UBSan.
 test: host-test
+	cd ../.. && python3 -c 'import json, sys; sys.path.insert(0, "tests"); \
+	  from test_firmware import vectors_to_lines; \
+	  sys.stdout.write(vectors_to_lines(json.load(open("tests/vectors/protocol_vectors.json"))))' \
+	  > firmware/arduino/$(BUILD)/vectors.txt
+	$(BUILD)/host_vectors $(BUILD)/vectors.txt
+	$(BUILD)/fuzz_core 20000 1
 
 # --- simavr harness ---
 SIMAVR_CFLAGS := $(shell pkg-config --cflags simavr simavrparts 2>/dev/null || echo -I/usr/include/simavr -I/usr/include/simavr/parts)

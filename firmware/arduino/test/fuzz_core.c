@@ -1,0 +1,432 @@
+/*
+ * fuzz_core.c - bounded random-input test of fw_core's receiver (run under ASan/UBSan).
+ *
+ *   fuzz_core [ITERATIONS [SEED]]     defaults 20000 and 1; prints one summary line
+ *
+ * Feeds a seeded mix of valid host frames, mutated frames (bit flips, inserted, deleted and
+ * duplicated bytes, truncation, missing delimiters) and raw noise, with the clock advancing
+ * at random, and checks after every delimiter-terminated segment:
+ *   - a segment that an independent reference decoder rejects (framing, length, CRC) changes
+ *     neither the setpoint (targets, max_step, extrapolation) nor enabled/failsafe, and
+ *     nothing is sent in reply; a CRC-valid SET_TARGETS of a wrong length does not change the
+ *     setpoint either;
+ *   - every reply is one well-formed firmware frame (type >= 0x80, CRC ok, <= 42 bytes);
+ *   - commanded pulses stay inside the calibration range and move at most one slew step per
+ *     period (except the re-clamp that SET_CALIBRATION specifies);
+ *   - counters never decrease.
+ * No crash and no hang are checked by the sanitizers and by finishing.
+ */
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+
+#include "../fw_core.h"
+
+#define EEPROM_SIZE 1024u
+
+static uint64_t rng_state;
+
+static uint32_t rnd(void) /* xorshift64* */
+{
+    rng_state ^= rng_state >> 12;
+    rng_state ^= rng_state << 25;
+    rng_state ^= rng_state >> 27;
+    return (uint32_t)((rng_state * 2685821657736338717ull) >> 32);
+}
+
+static uint32_t rnd_below(uint32_t n) { return n ? rnd() % n : 0; }
+
+/* ---- independent reference: table-driven CRC, straightforward COBS ------------------------ */
+
+static uint16_t crc_table[256];
+
+static void crc_init(void)
+{
+    for (unsigned i = 0; i < 256; ++i) {
+        uint16_t c = (uint16_t)(i << 8);
+        for (int b = 0; b < 8; ++b) {
+            c = (uint16_t)((c & 0x8000) ? (c << 1) ^ 0x1021 : c << 1);
+        }
+        crc_table[i] = c;
+    }
+}
+
+static uint16_t ref_crc(const uint8_t *d, size_t n)
+{
+    uint16_t c = 0xFFFF;
+    for (size_t i = 0; i < n; ++i) {
+        c = (uint16_t)((c << 8) ^ crc_table[((c >> 8) ^ d[i]) & 0xFF]);
+    }
+    return c;
+}
+
+/* Returns the decoded length or -1. */
+static int ref_cobs_decode(const uint8_t *in, size_t n, uint8_t *out)
+{
+    size_t i = 0, o = 0;
+    while (i < n) {
+        size_t code = in[i];
+        if (code == 0 || i + code > n) {
+            return -1;
+        }
+        for (size_t k = i + 1; k < i + code; ++k) {
+            if (in[k] == 0) {
+                return -1;
+            }
+            out[o++] = in[k];
+        }
+        i += code;
+        if (code != 0xFF && i < n) {
+            out[o++] = 0;
+        }
+    }
+    return (int)o;
+}
+
+/* ---- harness ------------------------------------------------------------------------------ */
+
+typedef struct {
+    uint8_t eeprom[EEPROM_SIZE];
+    uint8_t out[4096];
+    size_t out_len;
+    int frames_out;
+    int bad_reply;
+    uint16_t last_pulse[FW_SERVO_COUNT];
+    int have_last;
+    int allow_jump; /* an accepted SET_CALIBRATION re-clamps the pulse (specified jump) */
+    fw_core_t *core;
+    long violations;
+} sim_t;
+
+static sim_t sim;
+static fw_core_t core;
+
+static void fail(const char *what, long seg)
+{
+    if (sim.violations++ < 10) {
+        printf("violation at segment %ld: %s\n", seg, what);
+    }
+}
+
+static int eeprom_read(void *ctx, uint16_t a, uint8_t *b, uint16_t n)
+{
+    (void)ctx;
+    if ((size_t)a + n > EEPROM_SIZE) {
+        return -1;
+    }
+    memcpy(b, sim.eeprom + a, n);
+    return 0;
+}
+
+static int eeprom_write(void *ctx, uint16_t a, const uint8_t *b, uint16_t n)
+{
+    (void)ctx;
+    if ((size_t)a + n > EEPROM_SIZE) {
+        return -1;
+    }
+    memcpy(sim.eeprom + a, b, n);
+    return 0;
+}
+
+static void tx(void *ctx, const uint8_t *w, uint16_t n)
+{
+    (void)ctx;
+    uint8_t body[64];
+    int m = (n >= 2 && n <= FW_WIRE_MAX && w[n - 1] == 0 && memchr(w, 0, n - 1) == NULL)
+                ? ref_cobs_decode(w, n - 1u, body)
+                : -1;
+    if (m < 4 || m > (int)FW_BODY_MAX || body[0] < 0x80 ||
+        ref_crc(body, (size_t)m - 2) != (uint16_t)(body[m - 2] | (body[m - 1] << 8))) {
+        sim.bad_reply = 1;
+    }
+    if (sim.out_len + n <= sizeof sim.out) {
+        memcpy(sim.out + sim.out_len, w, n);
+        sim.out_len += n;
+    }
+    sim.frames_out++;
+}
+
+static long cur_seg;
+
+static void pulses(void *ctx, const uint16_t p[FW_SERVO_COUNT])
+{
+    (void)ctx;
+    for (unsigned i = 0; i < FW_SERVO_COUNT; ++i) {
+        const fw_cal_t *cal = &sim.core->cal[i];
+        if (p[i] < cal->min_pulse || p[i] > cal->max_pulse) {
+            fail("pulse outside the calibration range", cur_seg);
+        }
+        uint32_t step = (uint32_t)cal->max_speed * FW_PERIOD_MS / 1000u;
+        if (step < 1) {
+            step = 1;
+        }
+        uint32_t d = p[i] > sim.last_pulse[i] ? p[i] - sim.last_pulse[i] : sim.last_pulse[i] - p[i];
+        if (sim.have_last && !sim.allow_jump && d > step) {
+            fail("pulse moved more than one slew step in a period", cur_seg);
+        }
+        sim.last_pulse[i] = p[i];
+    }
+    sim.have_last = 1;
+    sim.allow_jump = 0;
+}
+
+static const fw_hal_t hal = {NULL, eeprom_read, eeprom_write, NULL, pulses, tx};
+
+/* ---- frame generation --------------------------------------------------------------------- */
+
+static uint8_t host_seq;
+
+/* A valid host frame (wire, with delimiter) of a random type, mostly SET_TARGETS. */
+static size_t make_frame(uint8_t *wire)
+{
+    static const uint8_t types[] = {2, 2, 2, 2, 2, 2, 3, 3, 8, 9, 10, 1, 4, 5, 6, 11, 7, 0x80, 0x42};
+    uint8_t body[FW_BODY_MAX];
+    uint8_t type = types[rnd_below(sizeof types)];
+    uint8_t len;
+    switch (type) {
+    case 2: {
+        static const uint8_t lens[] = {6, 8, 14, 14, 6, 7, 0, 12};
+        len = lens[rnd_below(sizeof lens)];
+        break;
+    }
+    case 1:
+        len = 1;
+        break;
+    case 6:
+        len = 10;
+        break;
+    case 11:
+        len = 3;
+        break;
+    case 9:
+        len = (uint8_t)rnd_below(10);
+        break;
+    default:
+        len = rnd_below(8) ? 0 : (uint8_t)rnd_below(5);
+        break;
+    }
+    body[0] = type;
+    body[1] = host_seq;
+    host_seq = (uint8_t)(host_seq + (rnd_below(10) ? 1 : rnd_below(256)));
+    for (uint8_t i = 0; i < len; ++i) {
+        body[2 + i] = (uint8_t)rnd();
+    }
+    if (type == 1) {
+        body[2] = rnd_below(4) ? 1 : (uint8_t)rnd(); /* mostly the right version */
+    }
+    if (type == 11 && rnd_below(2)) { /* keep the failsafe out of the way half of the time */
+        body[2] = 0x60;
+        body[3] = 0xEA; /* 60000 ms */
+        body[4] = (uint8_t)rnd_below(3);
+    }
+    if (type == 6 && rnd_below(2)) { /* a plausible calibration */
+        uint16_t mn = (uint16_t)(500 + rnd_below(2000)), ce = (uint16_t)(mn + 1 + rnd_below(1000));
+        uint16_t mx = (uint16_t)(ce + 1 + rnd_below(5200u - ce));
+        body[2] = (uint8_t)rnd_below(3);
+        body[3] = (uint8_t)mn;
+        body[4] = (uint8_t)(mn >> 8);
+        body[5] = (uint8_t)mx;
+        body[6] = (uint8_t)(mx >> 8);
+        body[7] = (uint8_t)ce;
+        body[8] = (uint8_t)(ce >> 8);
+        body[9] = rnd_below(2) ? 1 : 0xFF;
+        body[10] = (uint8_t)rnd();
+        body[11] = (uint8_t)rnd();
+    }
+    uint16_t crc = ref_crc(body, 2u + len);
+    body[2 + len] = (uint8_t)crc;
+    body[3 + len] = (uint8_t)(crc >> 8);
+    size_t n = fw_cobs_encode(body, 4u + len, wire);
+    wire[n++] = 0;
+    return n;
+}
+
+/* Corrupt a frame in place; returns the new length (buffer has room for +8). */
+static size_t mutate(uint8_t *w, size_t n)
+{
+    switch (rnd_below(7)) {
+    case 0: /* flip 1..3 bits */
+    case 1:
+        for (uint32_t k = 0, m = 1 + rnd_below(3); k < m; ++k) {
+            w[rnd_below((uint32_t)n)] ^= (uint8_t)(1u << rnd_below(8));
+        }
+        return n;
+    case 2: /* delete a byte */
+        if (n > 1) {
+            size_t i = rnd_below((uint32_t)n);
+            memmove(w + i, w + i + 1, n - i - 1);
+            return n - 1;
+        }
+        return n;
+    case 3: { /* insert a byte */
+        size_t i = rnd_below((uint32_t)n + 1);
+        memmove(w + i + 1, w + i, n - i);
+        w[i] = (uint8_t)rnd();
+        return n + 1;
+    }
+    case 4: /* truncate (maybe losing the delimiter) */
+        return rnd_below((uint32_t)n + 1);
+    case 5: /* duplicate a stretch */
+        if (n > 4) {
+            size_t i = rnd_below((uint32_t)n - 4), k = 1 + rnd_below(4);
+            memmove(w + i + k, w + i, n - i);
+            return n + k;
+        }
+        return n;
+    default: /* random byte */
+        w[rnd_below((uint32_t)n)] = (uint8_t)rnd();
+        return n;
+    }
+}
+
+/* ---- main --------------------------------------------------------------------------------- */
+
+typedef struct {
+    uint8_t enabled, failsafe, has_setpoint;
+    uint16_t target[FW_SERVO_COUNT], max_step;
+    int16_t sp_offset[FW_SERVO_COUNT], sp_rate[FW_SERVO_COUNT];
+    uint32_t sp_t_rx_ms;
+} snap_t;
+
+static void snap(snap_t *s)
+{
+    memset(s, 0, sizeof *s);
+    s->enabled = core.enabled;
+    s->failsafe = core.failsafe;
+    s->has_setpoint = core.has_setpoint;
+    memcpy(s->target, core.target, sizeof s->target);
+    s->max_step = core.max_step;
+    memcpy(s->sp_offset, core.sp_offset, sizeof s->sp_offset);
+    memcpy(s->sp_rate, core.sp_rate, sizeof s->sp_rate);
+    s->sp_t_rx_ms = core.sp_t_rx_ms;
+}
+
+int main(int argc, char **argv)
+{
+    long iterations = argc > 1 ? atol(argv[1]) : 20000;
+    unsigned long seed = argc > 2 ? strtoul(argv[2], NULL, 0) : 1;
+    rng_state = 0x9E3779B97F4A7C15ull ^ seed;
+    crc_init();
+    memset(sim.eeprom, 0xFF, sizeof sim.eeprom);
+    sim.core = &core;
+    fw_init(&core, &hal);
+
+    /* stream of bytes; the reference splits it where the core does */
+    static uint8_t stream[256];
+    uint8_t ref_buf[64];
+    size_t ref_len = 0;
+    int ref_discard = 0;
+    uint32_t now = 0;
+    long segments = 0, valid = 0, invalid = 0, accepted_setpoints = 0;
+    uint16_t last_counters[4] = {0, 0, 0, 0};
+
+    for (long it = 0; it < iterations; ++it) {
+        size_t n;
+        uint32_t kind = rnd_below(10);
+        if (rnd_below(12) == 0) {
+            /* keep it lively: flush, CLEAR_FAILSAFE, ENABLE (after failsafes and DISABLEs) */
+            n = 0;
+            stream[n++] = 0;
+            for (int k = 0; k < 2; ++k) {
+                uint8_t body[4];
+                body[0] = k == 0 ? FW_MSG_CLEAR_FAILSAFE : FW_MSG_ENABLE;
+                body[1] = host_seq++;
+                uint16_t crc = ref_crc(body, 2);
+                body[2] = (uint8_t)crc;
+                body[3] = (uint8_t)(crc >> 8);
+                n += fw_cobs_encode(body, 4, stream + n);
+                stream[n++] = 0;
+            }
+        } else if (kind < 7) {
+            n = make_frame(stream);
+            if (kind >= 3) {
+                n = mutate(stream, n);
+            }
+        } else { /* noise, some zeros */
+            n = rnd_below(70);
+            for (size_t i = 0; i < n; ++i) {
+                stream[i] = rnd_below(8) ? (uint8_t)rnd() : 0;
+            }
+        }
+        if (rnd_below(4) == 0) {
+            now += rnd_below(45); /* ms; crosses period ends at random */
+            fw_advance(&core, now);
+        }
+
+        /* feed byte by byte, checking at every delimiter */
+        for (size_t i = 0; i < n; ++i) {
+            uint8_t b = stream[i];
+            if (b != 0) {
+                fw_rx(&core, &b, 1);
+                if (!ref_discard) {
+                    if (ref_len < FW_WIRE_MAX - 1u) {
+                        ref_buf[ref_len++] = b;
+                    } else {
+                        ref_len = 0;
+                        ref_discard = 1;
+                    }
+                }
+                continue;
+            }
+            /* a delimiter: one segment */
+            ++segments;
+            cur_seg = segments;
+            uint8_t body[64];
+            int m = (!ref_discard && ref_len > 0) ? ref_cobs_decode(ref_buf, ref_len, body) : -1;
+            int ok = m >= (int)FW_BODY_MIN && m <= (int)FW_BODY_MAX &&
+                     ref_crc(body, (size_t)m - 2) == (uint16_t)(body[m - 2] | (body[m - 1] << 8));
+            int bad_len_targets = ok && body[0] == FW_MSG_SET_TARGETS &&
+                                  !(m - 4 == 6 || m - 4 == 8 || m - 4 == 14);
+            snap_t before, after;
+            snap(&before);
+            sim.out_len = 0;
+            sim.bad_reply = 0;
+            if (ok && body[0] == FW_MSG_SET_CALIBRATION) {
+                sim.allow_jump = 1;
+            }
+            fw_rx(&core, &b, 1);
+            snap(&after);
+            if (!ok && ref_len > 0 && !ref_discard) {
+                ++invalid;
+            } else if (ok) {
+                ++valid;
+            }
+            if (!ok && memcmp(&before, &after, sizeof before) != 0) {
+                fail("a rejected frame changed the state", segments);
+            }
+            if (!ok && sim.out_len) {
+                fail("a rejected frame was answered", segments);
+            }
+            if (bad_len_targets && (before.has_setpoint != after.has_setpoint ||
+                                    memcmp(before.sp_offset, after.sp_offset,
+                                           sizeof before.sp_offset) != 0 ||
+                                    before.sp_t_rx_ms != after.sp_t_rx_ms)) {
+                fail("SET_TARGETS of a bad length changed the setpoint", segments);
+            }
+            if (before.has_setpoint != after.has_setpoint ||
+                memcmp(before.sp_offset, after.sp_offset, sizeof before.sp_offset) != 0 ||
+                memcmp(before.sp_rate, after.sp_rate, sizeof before.sp_rate) != 0 ||
+                before.sp_t_rx_ms != after.sp_t_rx_ms) {
+                ++accepted_setpoints; /* (only from valid frames, checked above) */
+            }
+            if (sim.bad_reply) {
+                fail("malformed reply", segments);
+            }
+            uint16_t cnt[4] = {core.crc_errors, core.framing_errors, core.dropped,
+                               core.out_of_order};
+            for (int k = 0; k < 4; ++k) {
+                if (cnt[k] < last_counters[k]) {
+                    fail("a counter decreased", segments);
+                }
+                last_counters[k] = cnt[k];
+            }
+            ref_len = 0;
+            ref_discard = 0;
+        }
+    }
+    printf("fuzz: %ld iterations, %ld segments (%ld valid, %ld rejected), %ld setpoints "
+           "accepted, seed %lu: %s\n",
+           iterations, segments, valid, invalid, accepted_setpoints, seed,
+           sim.violations ? "FAILED" : "ok");
+    return sim.violations ? 1 : 0;
+}
