@@ -181,6 +181,11 @@ class TrackerConfig:
                                unit="px", ge=0, le=31)
     refine_iterations: int = opt(2, "Gauss-Newton steps of the patch refinement per frame.",
                                  ge=1, le=20)
+    refine_threshold_px: float = opt(1.0, "Refined position off the final homography (RANSAC on the "
+                                          "refined positions) by more than this: an outlier.",
+                                     unit="px", gt=0, le=100)
+    probation_frames: int = opt(5, "Frames a replenished feature is tracked and checked against "
+                                   "the homography before it helps estimate it.", ge=0, le=1000)
     min_ncc: float = opt(0.7, "Normalized cross-correlation with the birth patch below which a "
                               "feature is dropped (refinement on).", ge=-1, le=1)
 

@@ -1,0 +1,846 @@
+"""Vision front end: corner detection, LK tracking, homography lock and re-initialisation.
+
+Per frame (:meth:`FeatureTracker.update`), on the capture image downsampled to the
+processing size (``cv2.pyrDown`` for an exact half, else ``cv2.resize`` INTER_AREA; K is
+scaled to match, see :meth:`CameraModel.scaled_to`):
+
+1. **flow**: pyramidal Lucas-Kanade from the previous frame (window, levels and termination
+   from ``tracker.*``), then the backward pass for the forward-backward check. The backward
+   pass starts at the original positions (``OPTFLOW_USE_INITIAL_FLOW``) and runs on the base
+   level only: a correct forward track leaves nothing to search for, a wrong one does not
+   converge back. OpenCV's Python binding does not accept the pyramids of
+   ``cv2.buildOpticalFlowPyramid`` (checked with OpenCV 5.1: "Expected Ptr<cv::UMat> for
+   argument 'prevImg'"), so they cannot be shared between passes; skipping the backward
+   pyramid is what makes the check cheap (about a third of a full backward pass).
+2. **model**: the surviving points are undistorted to normalized x, y (cv2.undistortPoints;
+   the image is never undistorted) and a RANSAC homography reference -> current is fitted in
+   normalized coordinates (a rotating camera moves image points by H = R up to scale there,
+   distortion or not). Points off it by more than ``tracker.ransac_threshold_px`` are
+   outliers and are dropped.
+3. **refine**: LK from frame to frame has a bias that grows with the rotation between frames
+   (the patch rotates inside its window), and a bias repeated every frame accumulates into
+   drift. Each feature therefore keeps the patch it was born with; its position is refined
+   against that patch, sampled through the local warp the homography predicts (birth frame ->
+   reference -> current, distortion included), by a few inverse-compositional Gauss-Newton
+   steps on the translation. The error no longer accumulates: the tracked position is
+   measured against the birth patch every frame. Patches whose normalized cross-correlation
+   falls below ``tracker.min_ncc`` are dropped; a second RANSAC homography, on the refined
+   positions with the tighter ``tracker.refine_threshold_px``, is the frame's model, and the
+   features off it are dropped too (a point on a moving object, or being covered by one).
+4. **replenish**: when fewer than ``tracker.redetect_below`` features remain, new corners are
+   detected away from the live ones, and each new feature's desired position is its position
+   mapped through the current -> reference homography. The reference itself never changes
+   except by an explicit :meth:`FeatureTracker.lock` / :meth:`FeatureTracker.relock`.
+
+Coordinates: "px" are pixels of the *capture* image (OpenCV convention, (0, 0) is the centre
+of the top-left pixel), distorted, as the camera delivers them; "norm" are undistorted
+normalized coordinates x = X/Z, y = Y/Z of the camera frame. All ``tracker.*_px`` and
+``detector.*_px`` settings are in pixels of the *processing* image.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+
+from .camera_model import CameraModel, load_calibration
+from .config import Config, DetectorConfig, ProcessingConfig, TrackerConfig
+from .frames import Frame
+
+__all__ = ["CornerDetector", "FeatureTracker", "TrackResult", "StageTimes", "VisionError",
+           "LockError", "Downsampler", "homography_transform", "fit_rotation_zoom"]
+
+log = logging.getLogger(__name__)
+
+# cv2.cornerSubPix termination: sub-pixel corners to 0.001 px or 30 iterations.
+_SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.001)
+# Gauss-Newton Hessian of a patch below this (grey levels^2 per pixel) is flat: no feature.
+_MIN_PATCH_EIGEN = 1.0
+# New features get their desired position from the rotation+zoom model instead of the
+# homography when its RMS residual is at most this much larger (processing px): it fits as well
+# (so the camera really rotates about its centre and K is right) and extrapolates better.
+_MODEL_SELECT_MARGIN_PX = 0.05
+# Fixed RNG state of the USAC homography, so runs are reproducible.
+_USAC_SEED = 12345
+
+
+class VisionError(ValueError):
+    """Bad input to the vision front end (one-line message)."""
+
+
+class LockError(RuntimeError):
+    """lock()/relock() is not possible now (too few features, no frame yet, already locked)."""
+
+
+@dataclass
+class StageTimes:
+    """Wall time of each stage of one update, milliseconds (time.perf_counter)."""
+
+    downsample_ms: float = 0.0   # capture -> processing size
+    flow_ms: float = 0.0         # LK forward + backward
+    model_ms: float = 0.0        # undistort points + RANSAC homography (both fits)
+    refine_ms: float = 0.0       # patch refinement against the birth patches
+    replenish_ms: float = 0.0    # detection of new corners and their templates
+    total_ms: float = 0.0
+
+
+@dataclass(frozen=True)
+class TrackResult:
+    """Features of one frame. Row i of every array is the same feature.
+
+    ids: (N,) int64 feature ids, unique over the tracker's life.
+    xy_norm: (N, 2) float64 current undistorted normalized x, y (camera frame) = s.
+    xy_desired_norm: (N, 2) float64 desired x, y = s*, the feature's position in the
+        reference view. The control error is e = xy_norm - xy_desired_norm (only meaningful
+        when ``locked``).
+    px: (N, 2) float32 current position in capture-image pixels (distorted).
+    H_cur_to_ref: (3, 3) float64 homography of normalized coordinates, current -> reference:
+        [x_ref, y_ref, 1] ~ H [x, y, 1] (for a purely rotating camera H = R_ref<-cur up to
+        scale); None when it could not be estimated.
+    n_inliers: features consistent with the homography (all N are, after the outlier drop).
+    n_new: features added by replenishment in this frame (they are the last rows).
+    locked: a reference is held; lost: fewer than ``tracker.min_features`` inliers (the
+        controller goes to RECOVER; the reference is kept).
+    index, t_capture_s: the frame's counter and capture time (from :class:`Frame`).
+    locks, relocks: how often lock() and relock() were called on this tracker.
+    """
+
+    index: int
+    t_capture_s: float
+    ids: np.ndarray
+    xy_norm: np.ndarray
+    xy_desired_norm: np.ndarray
+    px: np.ndarray
+    H_cur_to_ref: np.ndarray | None
+    n_inliers: int
+    n_new: int
+    locked: bool
+    lost: bool
+    locks: int
+    relocks: int
+    times: StageTimes = field(default_factory=StageTimes)
+
+    @property
+    def n(self) -> int:
+        return int(self.ids.shape[0])
+
+    @property
+    def error_norm(self) -> np.ndarray:
+        """e = s - s*, (N, 2) normalized."""
+        return self.xy_norm - self.xy_desired_norm
+
+
+def homography_transform(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """Apply a 3x3 homography to points (..., 2) -> (..., 2) float64 (cv2.perspectiveTransform)."""
+    xy = np.asarray(xy, np.float64)
+    if xy.size == 0:
+        return np.zeros(xy.shape, np.float64)
+    out = cv2.perspectiveTransform(np.ascontiguousarray(xy).reshape(-1, 1, 2),
+                                   np.asarray(H, np.float64))
+    return out.reshape(xy.shape)
+
+
+def fit_rotation_zoom(ref_xy: np.ndarray, cur_xy: np.ndarray, H0: np.ndarray,
+                      iterations: int = 6) -> tuple[np.ndarray, float]:
+    """Least-squares M = diag(s, s, 1) R mapping normalized ref -> cur points; (M, rms).
+
+    The image motion of a camera that only rotates (R) and zooms (s, about the principal
+    point) in normalized coordinates: 4 degrees of freedom instead of the homography's 8, so
+    it extrapolates far better from features covering part of the image. Gauss-Newton on
+    (rotation vector, log s) from the decomposition of the homography ``H0`` (ref -> cur).
+    rms: root-mean-square residual, normalized units.
+    """
+    x = np.c_[np.asarray(ref_xy, np.float64), np.ones(len(ref_xy))]       # (n, 3)
+    y = np.asarray(cur_xy, np.float64)
+    Hn = H0 / np.linalg.norm(H0[2]) * np.sign(np.linalg.det(H0))
+    s = 0.5 * (np.linalg.norm(Hn[0]) + np.linalg.norm(Hn[1]))
+    U, _, Vt = np.linalg.svd(np.diag([1 / s, 1 / s, 1.0]) @ Hn)
+    R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    n = len(y)
+    r = np.zeros(2 * n)
+    for _ in range(iterations):
+        p = x @ R.T                                                      # (n, 3) = R x
+        q = p * (s, s, 1.0)
+        iz = 1.0 / q[:, 2]
+        u, v = q[:, 0] * iz, q[:, 1] * iz
+        r = np.r_[u - y[:, 0], v - y[:, 1]]
+        # d pi / d q (2 x 3 per point)
+        dq_du = np.stack([iz, np.zeros(n), -u * iz], 1)
+        dq_dv = np.stack([np.zeros(n), iz, -v * iz], 1)
+        # d q / d omega = S (-[p]x) for a left perturbation exp([w]x) R
+        px_ = np.zeros((n, 3, 3))
+        px_[:, 0, 1], px_[:, 0, 2] = p[:, 2], -p[:, 1]
+        px_[:, 1, 0], px_[:, 1, 2] = -p[:, 2], p[:, 0]
+        px_[:, 2, 0], px_[:, 2, 1] = p[:, 1], -p[:, 0]
+        dq_dw = px_ * np.array([s, s, 1.0])[None, :, None]               # S (-[p]x)
+        dq_dl = q * (1.0, 1.0, 0.0)                                      # d q / d log s
+        Ju = np.c_[np.einsum("nk,nkj->nj", dq_du, dq_dw), (dq_du * dq_dl).sum(1)]
+        Jv = np.c_[np.einsum("nk,nkj->nj", dq_dv, dq_dw), (dq_dv * dq_dl).sum(1)]
+        J = np.r_[Ju, Jv]
+        step = np.linalg.lstsq(J, -r, rcond=None)[0]
+        R = cv2.Rodrigues(step[:3])[0] @ R
+        s *= math.exp(step[3])
+        if np.abs(step).max() < 1e-12:
+            break
+    M = np.diag([s, s, 1.0]) @ R
+    res = homography_transform(M, ref_xy) - y
+    return M, float(np.sqrt((res ** 2).sum(1).mean()))
+
+
+# -------------------------------------------------------------------------------------------
+# Downsampling
+# -------------------------------------------------------------------------------------------
+
+
+class Downsampler:
+    """Capture -> processing size into two alternating preallocated buffers.
+
+    An exact half uses cv2.pyrDown (pixel i of the result sits at 2i of the input, so K
+    scales by the plain ratio); any other size cv2.resize INTER_AREA (pixel centres map as
+    (i + 0.5) / s - 0.5). ``pixel_offset`` is that convention for CameraModel.scaled_to.
+    """
+
+    def __init__(self, capture_size: tuple[int, int], processing_size: tuple[int, int]):
+        self.capture_size = (int(capture_size[0]), int(capture_size[1]))
+        self.processing_size = (int(processing_size[0]), int(processing_size[1]))
+        cw, ch = self.capture_size
+        pw, ph = self.processing_size
+        if (pw, ph) == (cw, ch):
+            self.method = "none"
+        elif 2 * pw == cw and 2 * ph == ch:
+            self.method = "pyrdown"
+        else:
+            self.method = "resize"
+        self.pixel_offset = 0.5 if self.method == "resize" else 0.0
+        self.sx = cw / pw
+        self.sy = ch / ph
+        self._bufs = [np.empty((ph, pw), np.uint8), np.empty((ph, pw), np.uint8)]
+        self._k = 0
+
+    def __call__(self, image: np.ndarray) -> np.ndarray:
+        if self.method == "none":
+            return image
+        self._k ^= 1
+        dst = self._bufs[self._k]
+        if self.method == "pyrdown":
+            cv2.pyrDown(image, dst, self.processing_size)
+        else:
+            cv2.resize(image, self.processing_size, dst, interpolation=cv2.INTER_AREA)
+        return dst
+
+    def to_capture(self, p: np.ndarray) -> np.ndarray:
+        """Processing-image pixels (N, 2) -> capture-image pixels (N, 2) float32."""
+        o = self.pixel_offset
+        out = np.empty(p.shape, np.float32)
+        out[:, 0] = (p[:, 0] + o) * self.sx - o
+        out[:, 1] = (p[:, 1] + o) * self.sy - o
+        return out
+
+    def to_processing(self, p: np.ndarray) -> np.ndarray:
+        """Capture-image pixels (N, 2) -> processing-image pixels (N, 2) float32."""
+        o = self.pixel_offset
+        out = np.empty(p.shape, np.float32)
+        out[:, 0] = (p[:, 0] + o) / self.sx - o
+        out[:, 1] = (p[:, 1] + o) / self.sy - o
+        return out
+
+
+# -------------------------------------------------------------------------------------------
+# Detector
+# -------------------------------------------------------------------------------------------
+
+
+class CornerDetector:
+    """Shi-Tomasi or Harris corners in a region of the processing image, spread over a grid.
+
+    The region is ``detector.mask_file`` when set (non-zero = allowed; resized to the
+    processing size with nearest neighbour), else a centred square of ``region_px`` pixels,
+    else a centred rectangle of ``region`` times the width and height. Candidates from
+    cv2.goodFeaturesToTrack are taken round-robin over ``grid`` buckets (strongest first in
+    each), so a textured edge cannot take all the slots; then cv2.cornerSubPix.
+    """
+
+    def __init__(self, cfg: DetectorConfig, size: tuple[int, int]):
+        self.cfg = cfg
+        self.width, self.height = int(size[0]), int(size[1])
+        self.region_mask = self._region_mask()
+        ys, xs = np.nonzero(self.region_mask)
+        if xs.size == 0:
+            raise VisionError(f"{cfg.mask_file}: detector.mask_file: expected some non-zero "
+                              f"(allowed) pixels, got none")
+        self.bbox = (int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1)
+        self._mask = np.empty_like(self.region_mask)
+
+    def _region_mask(self) -> np.ndarray:
+        cfg, w, h = self.cfg, self.width, self.height
+        if cfg.mask_file:
+            m = cv2.imread(str(cfg.mask_file), cv2.IMREAD_GRAYSCALE)
+            if m is None:
+                raise VisionError(f"{cfg.mask_file}: detector.mask_file: expected a greyscale "
+                                  f"image (PNG, PGM, ...), cannot read it")
+            if m.shape != (h, w):
+                m = cv2.resize(m, (w, h), interpolation=cv2.INTER_NEAREST)
+            return np.where(m > 0, 255, 0).astype(np.uint8)
+        if cfg.region_px is not None:
+            rw = rh = min(int(cfg.region_px), w, h) if cfg.region_px <= min(w, h) else None
+            if rw is None:
+                raise VisionError(f"detector.region_px: expected at most the processing size "
+                                  f"{w}x{h}, got {cfg.region_px}")
+        else:
+            rw, rh = max(1, round(cfg.region * w)), max(1, round(cfg.region * h))
+        m = np.zeros((h, w), np.uint8)
+        x0, y0 = (w - rw) // 2, (h - rh) // 2
+        m[y0:y0 + rh, x0:x0 + rw] = 255
+        return m
+
+    def detect(self, image: np.ndarray, max_count: int,
+               avoid_px: np.ndarray | None = None) -> np.ndarray:
+        """Up to ``max_count`` corners (n, 2) float32 in processing pixels, spread over the grid.
+
+        ``avoid_px`` (M, 2): live tracks; no corner closer than ``min_distance_px`` to them.
+        """
+        cfg = self.cfg
+        if max_count <= 0:
+            return np.zeros((0, 2), np.float32)
+        mask = self.region_mask
+        if avoid_px is not None and len(avoid_px):
+            mask = self._mask
+            np.copyto(mask, self.region_mask)
+            r = max(1, int(math.ceil(cfg.min_distance_px)))
+            for x, y in np.asarray(avoid_px).reshape(-1, 2):
+                cv2.circle(mask, (int(round(x)), int(round(y))), r, 0, -1)
+        # all candidates (maxCorners=0: the cost is the corner score, not the count), so the
+        # grid buckets can choose among them
+        pts = cv2.goodFeaturesToTrack(
+            image, maxCorners=0, qualityLevel=cfg.quality_level,
+            minDistance=cfg.min_distance_px, mask=mask, blockSize=cfg.block_size,
+            useHarrisDetector=cfg.method == "harris", k=cfg.harris_k)
+        if pts is None or len(pts) == 0:
+            return np.zeros((0, 2), np.float32)
+        pts = pts.reshape(-1, 2)
+        pts = pts[self._spread(pts, max_count)]
+        if cfg.subpix and len(pts):
+            win = cfg.subpix_window_px
+            pts = cv2.cornerSubPix(image, pts.reshape(-1, 1, 2).copy(), (win, win), (-1, -1),
+                                   _SUBPIX_CRITERIA).reshape(-1, 2)
+        return np.ascontiguousarray(pts, np.float32)
+
+    def _spread(self, pts: np.ndarray, count: int) -> np.ndarray:
+        """Indices of ``count`` candidates taken round-robin over grid cells (strongest first).
+
+        ``pts`` is sorted strongest first (goodFeaturesToTrack's order).
+        """
+        n = len(pts)
+        gc, gr = self.cfg.grid
+        x0, y0, x1, y1 = self.bbox
+        cx = np.clip(((pts[:, 0] - x0) * gc / max(x1 - x0, 1)).astype(np.int64), 0, gc - 1)
+        cy = np.clip(((pts[:, 1] - y0) * gr / max(y1 - y0, 1)).astype(np.int64), 0, gr - 1)
+        cell = cy * gc + cx
+        order = np.arange(n)
+        by_cell = np.lexsort((order, cell))            # cell-major, strongest first in a cell
+        cs = cell[by_cell]
+        starts = np.flatnonzero(np.r_[True, cs[1:] != cs[:-1]])
+        counts = np.diff(np.r_[starts, n])
+        rank = np.empty(n, np.int64)
+        rank[by_cell] = order - np.repeat(starts, counts)
+        return np.lexsort((order, rank))[:count]       # round r of every cell, then round r+1
+
+
+# -------------------------------------------------------------------------------------------
+# Tracker
+# -------------------------------------------------------------------------------------------
+
+
+@dataclass
+class _Features:
+    """Per-feature state; row i is one feature. Compacted (rows removed) as features die."""
+
+    ids: np.ndarray        # (N,) int64
+    pts: np.ndarray        # (N, 1, 2) float32 current processing px
+    xy: np.ndarray         # (N, 2) float64 current normalized (undistorted pts)
+    anchor: np.ndarray     # (N, 3, 2) float64 reference-frame normalized: the feature, and the
+                           # points 1 px right and 1 px down of it in its birth frame
+    G: np.ndarray          # (N, 2, P*P) float32 Hessian^-1 * zero-mean template gradient
+    b0: np.ndarray         # (N, 2) float32 G . template
+    T: np.ndarray          # (N, P*P) float32 zero-mean template
+    T_norm: np.ndarray     # (N,) float32 |T|
+    born: np.ndarray       # (N,) int64 update count at birth (features of the reference: older)
+
+    @property
+    def n(self) -> int:
+        return int(self.ids.shape[0])
+
+    def keep(self, mask: np.ndarray) -> "_Features":
+        if mask.all():
+            return self
+        return _Features(*(getattr(self, f.name)[mask] for f in dataclasses.fields(self)))
+
+    @staticmethod
+    def empty(p2: int) -> "_Features":
+        return _Features(np.zeros(0, np.int64), np.zeros((0, 1, 2), np.float32),
+                         np.zeros((0, 2)), np.zeros((0, 3, 2)), np.zeros((0, 2, p2), np.float32),
+                         np.zeros((0, 2), np.float32), np.zeros((0, p2), np.float32),
+                         np.zeros(0, np.float32), np.zeros(0, np.int64))
+
+    def concat(self, other: "_Features") -> "_Features":
+        return _Features(*(np.concatenate([getattr(self, f.name), getattr(other, f.name)])
+                           for f in dataclasses.fields(self)))
+
+
+class FeatureTracker:
+    """Tracks corners frame to frame and holds the reference (desired) view.
+
+    ``camera``: the calibration (any size; scaled to the capture size by the width/height
+    ratios, then to the processing size). ``capture_size``: (width, height) of the frames
+    given to :meth:`update`. Before :meth:`lock` the tracker runs with a floating reference
+    (features are tracked and replenished so the controller can see whether there is enough
+    texture to lock; ``locked`` is False); after a total loss it re-detects. Once locked the
+    reference is only changed by :meth:`relock` (counted) or dropped by :meth:`unlock`.
+    """
+
+    def __init__(self, camera: CameraModel, capture_size: tuple[int, int],
+                 processing: ProcessingConfig, detector: DetectorConfig,
+                 tracker: TrackerConfig):
+        self.cfg = tracker
+        self.det_cfg = detector
+        self.down = Downsampler(capture_size, (processing.width, processing.height))
+        self.camera_capture = camera.scaled_to(*self.down.capture_size)
+        self.camera = self.camera_capture.scaled_to(*self.down.processing_size,
+                                                    pixel_offset=self.down.pixel_offset)
+        ca = camera.width / camera.height
+        ka = self.down.capture_size[0] / self.down.capture_size[1]
+        if abs(ca - ka) > 0.01 * ka:
+            log.warning("calibration %dx%d and capture %dx%d differ in aspect ratio: K is "
+                        "scaled anisotropically, which is right only for a binned sensor mode",
+                        camera.width, camera.height, *self.down.capture_size)
+        self.detector = CornerDetector(detector, self.down.processing_size)
+        w = tracker.window_px
+        self._lk_fw = dict(winSize=(w, w), maxLevel=tracker.pyramid_levels,
+                           criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS,
+                                     tracker.max_iterations, tracker.epsilon))
+        self._lk_bw = dict(winSize=(w, w), maxLevel=0,
+                           criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS,
+                                     tracker.max_iterations, tracker.epsilon),
+                           flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+        self._f_proc = math.sqrt(self.camera.fx * self.camera.fy)
+        self._usac = self._usac_params(tracker.ransac_threshold_px)
+        self._usac_fine = self._usac_params(tracker.refine_threshold_px)
+        # patch refinement: side P, grid offsets (P*P, 2) centred on the feature
+        p = tracker.refine_patch_px
+        if p in (1, 2):
+            raise VisionError(f"tracker.refine_patch_px: expected 0 (off) or at least 3, got {p}")
+        self._patch = p
+        r = (p - 1) / 2.0
+        g = np.arange(p, dtype=np.float32) - r
+        gu, gv = np.meshgrid(g, g)
+        # homogeneous grid offsets (P*P, 3): (u, v, 1)
+        self._gridh = np.stack([gu.ravel(), gv.ravel(), np.ones(p * p, np.float32)], 1)
+        self._M = np.empty((0, 2, 3), np.float32)
+        self._margin = max(r + 2.0, 2.0)
+        pw, ph = self.down.processing_size
+        self._bounds = (self._margin, self._margin, pw - 1 - self._margin, ph - 1 - self._margin)
+        self._feat = _Features.empty(p * p)
+        self._next_id = 0
+        self._prev: np.ndarray | None = None
+        self._H_ref2cur = np.eye(3)
+        self._locked = False
+        self._locks = 0
+        self._relocks = 0
+        self._last: TrackResult | None = None
+        self._last_index = -1
+        self._frame_no = 0
+
+    def _usac_params(self, threshold_px: float) -> Any:
+        p = cv2.UsacParams()
+        p.threshold = threshold_px / self._f_proc       # normalized units
+        p.confidence = 0.999
+        p.maxIterations = 500
+        p.final_polisher = cv2.LSQ_POLISHER
+        p.randomGeneratorState = _USAC_SEED
+        return p
+
+    @classmethod
+    def from_config(cls, cfg: Config, camera: CameraModel | None = None) -> "FeatureTracker":
+        """Tracker for ``cfg`` (calibration file loaded unless ``camera`` is given)."""
+        camera = camera or load_calibration(cfg.calibration.file)
+        return cls(camera, (cfg.camera.width, cfg.camera.height), cfg.processing, cfg.detector,
+                   cfg.tracker)
+
+    # ------------------------------------------------------------------------- public
+    @property
+    def locked(self) -> bool:
+        return self._locked
+
+    @property
+    def locks(self) -> int:
+        return self._locks
+
+    @property
+    def relocks(self) -> int:
+        return self._relocks
+
+    @property
+    def last(self) -> TrackResult | None:
+        """The result of the latest update (or lock)."""
+        return self._last
+
+    def update(self, frame: Frame | np.ndarray) -> TrackResult:
+        """Track one capture frame; returns its features (see :class:`TrackResult`)."""
+        t0 = time.perf_counter()
+        image, index, t_cap = self._unpack(frame)
+        self._frame_no += 1
+        times = StageTimes()
+        proc = self.down(image)
+        t1 = time.perf_counter()
+        times.downsample_ms = (t1 - t0) * 1e3
+        n_new = 0
+        H = None
+        n_inl = 0
+        if self._prev is None or self._feat.n == 0:
+            if not self._locked:
+                self._restart(proc)
+            n_inl = self._feat.n
+            H = np.eye(3) if n_inl else None
+            self._prev = proc
+            times.replenish_ms = (time.perf_counter() - t1) * 1e3
+        else:
+            H, n_inl, n_new = self._track(proc, times)
+            self._prev = proc
+        lost = n_inl < self.cfg.min_features
+        if lost and not self._locked and self._feat.n < self.cfg.min_features:
+            self._feat = _Features.empty(self._patch ** 2)   # floating: start over next frame
+        times.total_ms = (time.perf_counter() - t0) * 1e3
+        res = self._result(index, t_cap, H, n_inl, n_new, lost, times)
+        self._last = res
+        return res
+
+    def lock(self) -> TrackResult:
+        """Make the current view the reference: desired positions := current positions.
+
+        Raises LockError when already locked (use relock), before the first frame, or with
+        fewer than ``detector.min_acquire`` features even after detecting more.
+        """
+        if self._locked:
+            raise LockError("already locked; call relock() to replace the reference")
+        res = self._rebase()
+        self._locks += 1
+        self._locked = True
+        return self._replace_last(res)
+
+    def relock(self) -> TrackResult:
+        """Replace the reference by the current view (explicit, counted in ``relocks``)."""
+        res = self._rebase()
+        self._relocks += 1
+        self._locked = True
+        return self._replace_last(res)
+
+    def unlock(self) -> None:
+        """Drop the reference; tracking continues with a floating reference."""
+        self._locked = False
+
+    def desired_px(self, result: TrackResult | None = None) -> np.ndarray:
+        """Desired positions s* of a result as capture-image pixels (N, 2), for overlays."""
+        res = result or self._last
+        if res is None or res.n == 0:
+            return np.zeros((0, 2), np.float32)
+        return self.camera_capture.project(res.xy_desired_norm).astype(np.float32)
+
+    # ------------------------------------------------------------------------- internals
+    def _unpack(self, frame: Frame | np.ndarray) -> tuple[np.ndarray, int, float]:
+        if isinstance(frame, Frame):
+            image, index, t_cap = frame.image, frame.index, frame.t_capture_s
+        else:
+            image, index, t_cap = frame, self._last_index + 1, float("nan")
+        self._last_index = index
+        if not isinstance(image, np.ndarray) or image.dtype != np.uint8 or image.ndim != 2:
+            got = (f"{image.dtype} array of shape {image.shape}" if isinstance(image, np.ndarray)
+                   else type(image).__name__)
+            raise VisionError(f"frame {index}: expected a uint8 greyscale (height, width) image, "
+                              f"got {got}")
+        if (image.shape[1], image.shape[0]) != self.down.capture_size:
+            raise VisionError(f"frame {index}: expected {self.down.capture_size[0]}x"
+                              f"{self.down.capture_size[1]} (camera.width x camera.height), "
+                              f"got {image.shape[1]}x{image.shape[0]}")
+        return image, index, t_cap
+
+    def _restart(self, proc: np.ndarray) -> None:
+        """Floating reference := this frame; detect a fresh feature set."""
+        self._feat = _Features.empty(self._patch ** 2)
+        self._H_ref2cur = np.eye(3)
+        pts = self.detector.detect(proc, self.det_cfg.max_corners)
+        if len(pts):
+            self._add(proc, pts, np.eye(3), reference=True)
+
+    def _add(self, proc: np.ndarray, pts: np.ndarray, H_cur2ref: np.ndarray,
+             reference: bool = False) -> int:
+        """Add features at processing px ``pts`` (n, 2) of ``proc``; returns how many.
+
+        ``reference``: they define the reference (no probation); else they are replenished
+        ones, checked against the model for ``tracker.probation_frames`` before they vote.
+        """
+        pts = pts[self._inside(pts)]
+        if len(pts) == 0:
+            return 0
+        if self._patch:
+            G, b0, T, T_norm, ok = self._templates(proc, pts)
+        else:
+            m = len(pts)
+            G, b0 = np.zeros((m, 2, 0), np.float32), np.zeros((m, 2), np.float32)
+            T, T_norm, ok = np.zeros((m, 0), np.float32), np.ones(m, np.float32), np.ones(m, bool)
+        pts = pts[ok]
+        n = len(pts)
+        if n == 0:
+            return 0
+        three = np.empty((n, 3, 2), np.float64)
+        three[:, 0] = pts
+        three[:, 1] = pts + (1.0, 0.0)
+        three[:, 2] = pts + (0.0, 1.0)
+        xy = self.camera.undistort_points(three.reshape(-1, 2)).reshape(n, 3, 2)
+        anchor = homography_transform(H_cur2ref, xy)
+        ids = np.arange(self._next_id, self._next_id + n, dtype=np.int64)
+        self._next_id += n
+        born = self._frame_no - (self.cfg.probation_frames if reference else 0)
+        new = _Features(ids, pts.reshape(-1, 1, 2).astype(np.float32), xy[:, 0].copy(), anchor,
+                        G[ok], b0[ok], T[ok], T_norm[ok], np.full(n, born, np.int64))
+        self._feat = self._feat.concat(new)
+        return n
+
+    def _inside(self, p: np.ndarray) -> np.ndarray:
+        x0, y0, x1, y1 = self._bounds
+        return (p[:, 0] >= x0) & (p[:, 0] <= x1) & (p[:, 1] >= y0) & (p[:, 1] <= y1)
+
+    def _sample(self, img: np.ndarray, c: np.ndarray, J: np.ndarray | None) -> np.ndarray:
+        """Patches (n, P*P) float32 of ``img`` at centres c (n, 2) through local maps J (n,2,2).
+
+        Sample k of patch i is at c_i + J_i g_k (g_k the patch grid): one GEMM builds the
+        (P*P, n) remap map of all patches, one cv2.remap samples them (bilinear).
+        """
+        n = len(c)
+        M = self._M if self._M.shape[0] == n else np.empty((n, 2, 3), np.float32)
+        self._M = M
+        if J is None:
+            M[:, :, :2] = np.eye(2, dtype=np.float32)
+        else:
+            M[:, :, :2] = J
+        M[:, :, 2] = c
+        m = (self._gridh @ M.reshape(2 * n, 3).T).reshape(-1, n, 2)
+        s = cv2.remap(img, m, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        return s.T.astype(np.float32)
+
+    def _templates(self, proc: np.ndarray, pts: np.ndarray):
+        """Birth templates for the inverse-compositional refinement."""
+        c = pts.astype(np.float32)
+        T = self._sample(proc, c, None)
+        gx = 0.5 * (self._sample(proc, c + (1.0, 0.0), None) - self._sample(proc, c - (1.0, 0.0), None))
+        gy = 0.5 * (self._sample(proc, c + (0.0, 1.0), None) - self._sample(proc, c - (0.0, 1.0), None))
+        T -= T.mean(1, keepdims=True)
+        gx -= gx.mean(1, keepdims=True)
+        gy -= gy.mean(1, keepdims=True)
+        a, b, d = (gx * gx).sum(1), (gx * gy).sum(1), (gy * gy).sum(1)
+        det = a * d - b * b
+        # smallest eigenvalue per pixel of the patch's structure tensor
+        lam = 0.5 * (a + d - np.sqrt(np.maximum((a - d) ** 2 + 4 * b * b, 0))) / T.shape[1]
+        ok = (lam > _MIN_PATCH_EIGEN) & (det > 0)
+        det = np.where(ok, det, 1.0)
+        inv = np.stack([np.stack([d, -b], 1), np.stack([-b, a], 1)], 1) / det[:, None, None]
+        grad = np.stack([gx, gy], 1)                                   # (n, 2, P*P)
+        G = np.matmul(inv.astype(np.float32), grad)                    # (n, 2, P*P)
+        b0 = np.matmul(G, T[:, :, None])[:, :, 0]
+        T_norm = np.sqrt((T * T).sum(1))
+        return G, b0, T, T_norm, ok
+
+    def _fit(self, f: _Features, cur_xy: np.ndarray, params: Any,
+             threshold_px: float) -> tuple[np.ndarray | None, np.ndarray]:
+        """RANSAC homography reference -> current of normalized points; (H, inlier mask).
+
+        Only features past their probation vote (unless fewer than ``tracker.min_features``
+        are): replenished features, e.g. corners on the edge of an occluder that does not
+        move with the scene, must not outvote the established ones. Every feature is then
+        classified by its reprojection error against the model.
+        """
+        n = f.n
+        if n < 4:
+            return None, np.zeros(n, bool)
+        ref_xy = f.anchor[:, 0]
+        voters = (self._frame_no - f.born) >= self.cfg.probation_frames
+        nv = int(voters.sum())
+        if nv == n or nv < max(4, self.cfg.min_features):
+            H, mask = cv2.findHomography(ref_xy, cur_xy.astype(np.float64), params)
+            if H is None or mask is None or not np.all(np.isfinite(H)):
+                return None, np.zeros(n, bool)
+            if nv == n or H is None:
+                return H, mask.ravel().astype(bool)
+        else:
+            H, mask = cv2.findHomography(ref_xy[voters], cur_xy[voters].astype(np.float64), params)
+            if H is None or not np.all(np.isfinite(H)):
+                return None, np.zeros(n, bool)
+        err = homography_transform(H, ref_xy) - cur_xy
+        return H, np.hypot(err[:, 0], err[:, 1]) * self._f_proc <= threshold_px
+
+    def _track(self, proc: np.ndarray, times: StageTimes) -> tuple[np.ndarray | None, int, int]:
+        cfg = self.cfg
+        f = self._feat
+        t0 = time.perf_counter()
+        p0 = f.pts
+        p1, st, _ = cv2.calcOpticalFlowPyrLK(self._prev, proc, p0, None, **self._lk_fw)
+        pb, st_b, _ = cv2.calcOpticalFlowPyrLK(proc, self._prev, p1, p0.copy(), **self._lk_bw)
+        q = p1.reshape(-1, 2)
+        fb = np.abs(pb - p0).reshape(-1, 2).max(1)
+        good = (st.ravel() == 1) & (st_b.ravel() == 1) & (fb < cfg.fb_threshold_px) & self._inside(q)
+        t1 = time.perf_counter()
+        times.flow_ms = (t1 - t0) * 1e3
+        # (keep() returns the same object when nothing is dropped: no copies in the usual case)
+        f = f.keep(good)
+        q = q[good]
+        xy = self.camera.undistort_points(q)
+        H, inl = self._fit(f, xy, self._usac, cfg.ransac_threshold_px)
+        t2 = time.perf_counter()
+        if H is None:
+            f.pts = q.reshape(-1, 1, 2).astype(np.float32)
+            f.xy = xy.astype(np.float64)
+            self._feat = f
+            times.model_ms = (t2 - t1) * 1e3
+            return None, 0, 0
+        f = f.keep(inl)
+        q = q[inl]
+        if self._patch:
+            c, ncc = self._refine(proc, f, q, H)
+            ok = (ncc >= cfg.min_ncc) & self._inside(c)
+            f = f.keep(ok)
+            c = c[ok]
+            t3 = time.perf_counter()
+            times.refine_ms = (t3 - t2) * 1e3
+            # final model on the refined positions, with the tight threshold
+            xy = self.camera.undistort_points(c)
+            H2, inl = self._fit(f, xy, self._usac_fine, cfg.refine_threshold_px)
+            if H2 is not None:
+                H = H2
+                f = f.keep(inl)
+                c = c[inl]
+                xy = xy[inl]
+            times.model_ms = (t2 - t1 + time.perf_counter() - t3) * 1e3
+        else:
+            c = q
+            xy = xy[inl]
+            times.model_ms = (t2 - t1) * 1e3
+        f.pts = c.reshape(-1, 1, 2).astype(np.float32)
+        f.xy = xy.astype(np.float64)
+        self._feat = f
+        self._H_ref2cur = H
+        n_inl = f.n
+        n_new = 0
+        if n_inl >= cfg.min_features and f.n < cfg.redetect_below:
+            t5 = time.perf_counter()
+            n_new = self._replenish(proc)
+            times.replenish_ms = (time.perf_counter() - t5) * 1e3
+        return H, n_inl, n_new
+
+    def _refine(self, proc: np.ndarray, f: _Features, q: np.ndarray, H: np.ndarray):
+        """Inverse-compositional translation refinement of all features of ``f`` from q.
+
+        Returns (refined centres (n, 2) processing pixels, NCC with the birth patch (n,)).
+        """
+        n = f.n
+        if n == 0:
+            return np.zeros((0, 2), np.float32), np.zeros(0, np.float32)
+        a = homography_transform(H, f.anchor.reshape(-1, 2))
+        pa = self.camera.project(a).reshape(n, 3, 2)
+        J = np.empty((n, 2, 2), np.float32)
+        J[:, :, 0] = pa[:, 1] - pa[:, 0]          # d px_cur / d px_birth, x column
+        J[:, :, 1] = pa[:, 2] - pa[:, 0]
+        c = q.astype(np.float32)
+        for _ in range(self.cfg.refine_iterations):
+            S = self._sample(proc, c, J)
+            d = np.matmul(f.G, S[:, :, None])[:, :, 0] - f.b0   # step in birth-patch pixels
+            c -= np.matmul(J, d[:, :, None])[:, :, 0]
+        # NCC of the last sampled patch (before its final, sub-pixel step)
+        S -= S.mean(1, keepdims=True)
+        ncc = (S * f.T).sum(1) / np.maximum(np.sqrt((S * S).sum(1)) * f.T_norm, 1e-6)
+        return c, ncc
+
+    def _mapping_for_new(self) -> np.ndarray:
+        """Reference -> current map that gives new features their desired positions.
+
+        The frame's homography, unless the rotation-and-zoom model explains the features as
+        well (RMS within ``_MODEL_SELECT_MARGIN_PX``): then that one, whose 4 degrees of
+        freedom extrapolate to image parts without features (e.g. just uncovered after an
+        occlusion) where the 8 of a homography amplify the measurement noise ~20x.
+        """
+        f, H = self._feat, self._H_ref2cur
+        if f.n < 8:
+            return H
+        err = homography_transform(H, f.anchor[:, 0]) - f.xy
+        rms_h = float(np.sqrt((err ** 2).sum(1).mean()))
+        try:
+            M, rms_m = fit_rotation_zoom(f.anchor[:, 0], f.xy, H)
+        except np.linalg.LinAlgError:
+            return H
+        if (rms_m - rms_h) * self._f_proc <= _MODEL_SELECT_MARGIN_PX:
+            return M
+        return H
+
+    def _replenish(self, proc: np.ndarray) -> int:
+        f = self._feat
+        want = self.det_cfg.max_corners - f.n
+        if want <= 0:
+            return 0
+        pts = self.detector.detect(proc, want, f.pts.reshape(-1, 2))
+        if len(pts) == 0:
+            return 0
+        return self._add(proc, pts, np.linalg.inv(self._mapping_for_new()))
+
+    def _rebase(self) -> TrackResult:
+        if self._prev is None or self._last is None:
+            raise LockError("no frame tracked yet; call update() first")
+        f = self._feat
+        proc = self._prev
+        if f.n < self.det_cfg.min_acquire:
+            # too few features (e.g. lost): detect a fresh set in the current frame
+            self._feat = _Features.empty(self._patch ** 2)
+            self._H_ref2cur = np.eye(3)
+            pts = self.detector.detect(proc, self.det_cfg.max_corners)
+            if len(pts):
+                self._add(proc, pts, np.eye(3), reference=True)
+            f = self._feat
+            if f.n < self.det_cfg.min_acquire:
+                raise LockError(f"{f.n} features in the detection region, need "
+                                f"detector.min_acquire = {self.det_cfg.min_acquire}")
+        else:
+            # new reference = current view: anchors mapped through ref -> cur, centred on the
+            # measured positions
+            a = homography_transform(self._H_ref2cur, f.anchor.reshape(-1, 2)).reshape(-1, 3, 2)
+            f.anchor = a - a[:, :1] + f.xy[:, None, :]
+            f.born[:] = self._frame_no - self.cfg.probation_frames   # all define the reference
+        self._H_ref2cur = np.eye(3)
+        last = self._last
+        return self._result(last.index, last.t_capture_s, np.eye(3), f.n, 0, False,
+                            StageTimes())
+
+    def _replace_last(self, res: TrackResult) -> TrackResult:
+        res = dataclasses.replace(res, locked=True, locks=self._locks, relocks=self._relocks)
+        self._last = res
+        return res
+
+    def _result(self, index: int, t_cap: float, H_ref2cur: np.ndarray | None, n_inl: int,
+                n_new: int, lost: bool, times: StageTimes) -> TrackResult:
+        f = self._feat
+        p = f.pts.reshape(-1, 2)
+        H = None
+        if H_ref2cur is not None:
+            try:
+                H = np.linalg.inv(H_ref2cur)
+                H /= H[2, 2]
+            except np.linalg.LinAlgError:
+                H = None
+        return TrackResult(index=index, t_capture_s=t_cap, ids=f.ids.copy(), xy_norm=f.xy.copy(),
+                           xy_desired_norm=f.anchor[:, 0].copy(), px=self.down.to_capture(p),
+                           H_cur_to_ref=H, n_inliers=int(n_inl), n_new=int(n_new),
+                           locked=self._locked, lost=bool(lost), locks=self._locks,
+                           relocks=self._relocks, times=times)

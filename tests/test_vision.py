@@ -1,0 +1,377 @@
+"""Vision front end against ground truth: rendered rotations of a textured scene (tests/synthetic.py)."""
+
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from synthetic import RotatingView, roll_sequence, rot
+
+from gimbal_vbac.camera_model import load_calibration
+from gimbal_vbac.config import DetectorConfig, load_config, replace_in
+from gimbal_vbac.frames import Frame
+from gimbal_vbac.vision import (CornerDetector, Downsampler, FeatureTracker, LockError,
+                                VisionError)
+
+REPO = Path(__file__).resolve().parent.parent
+CFG = load_config(REPO / "configs" / "sim.yaml")
+MODEL = load_calibration(REPO / "calib" / "sim_640x480.yaml")
+
+
+@pytest.fixture(scope="module")
+def view():
+    return RotatingView(MODEL, seed=1)
+
+
+def tracker(**overrides):
+    cfg = CFG
+    for k, v in overrides.items():
+        cfg = replace_in(cfg, k.replace("__", "."), v)
+    return FeatureTracker.from_config(cfg, MODEL)
+
+
+class GroundTruth:
+    """Tracking error of every feature: its px against its birth px mapped by the true motion."""
+
+    def __init__(self, view, poses):
+        self.view, self.poses, self.birth = view, poses, {}
+
+    def errors(self, i, res):
+        for fid, p in zip(res.ids.tolist(), res.px):
+            self.birth.setdefault(fid, (i, p.astype(np.float64)))
+        out = np.zeros(res.n)
+        b = np.array([self.birth[f][0] for f in res.ids.tolist()], int)
+        for bi in np.unique(b):
+            m = b == bi
+            bp = np.array([self.birth[f][1] for f in res.ids[m].tolist()])
+            out[m] = np.linalg.norm(res.px[m] - self.view.map_px(bp, *self.poses[bi],
+                                                                 *self.poses[i]), axis=1)
+        return out
+
+    def desired_errors(self, trk, i, res, ref=0):
+        """Desired px of each feature against the true position of its scene point in the ref view."""
+        truth = self.view.map_px(res.px, *self.poses[i], *self.poses[ref])
+        return np.linalg.norm(trk.desired_px(res) - truth, axis=1)
+
+    def homography_error(self, res, i, ref=0):
+        """Max over a grid of reference pixels: estimated ref -> cur vs truth, px."""
+        g = np.stack(np.meshgrid(np.linspace(120, 520, 9), np.linspace(90, 390, 7)), -1)
+        g = g.reshape(-1, 2)
+        xy_ref = MODEL.undistort_points(g)
+        H = np.linalg.inv(res.H_cur_to_ref)
+        est = MODEL.project(cv2.perspectiveTransform(xy_ref.reshape(-1, 1, 2), H).reshape(-1, 2))
+        truth = self.view.map_px(g, *self.poses[ref], *self.poses[i])
+        return float(np.linalg.norm(est - truth, axis=1).max())
+
+
+def run(trk, frames, gt, lock_at=0):
+    out = []
+    for i, img in enumerate(frames):
+        res = trk.update(Frame(img, i / 45.0, i))
+        if i == lock_at:
+            res = trk.lock()
+        out.append((res, gt.errors(i, res)))
+    return out
+
+
+# ------------------------------------------------------------------------------- tracking
+
+@pytest.fixture(scope="module")
+def roll_run(view):
+    poses = roll_sequence(100)
+    rng = np.random.default_rng(7)
+    frames = [np.clip(view.render(R, s) + rng.normal(0, 1.0, (480, 640)), 0, 255).astype(np.uint8)
+              for R, s in poses]
+    trk = tracker()
+    gt = GroundTruth(view, poses)
+    return trk, gt, run(trk, frames, gt), poses
+
+
+def test_tracks_pure_rotation_with_roll_and_zoom(roll_run):
+    """Roll to +-50 deg at 2 deg/frame, yaw/pitch wander, zoom 1 -> 1.15: no drift."""
+    trk, gt, results, poses = roll_run
+    assert max(abs(math.degrees(math.atan2(R[1, 0], R[0, 0]))) for R, _ in poses) > 49
+    err = np.concatenate([e for _, e in results[1:]])
+    assert len(err) > 80 * 99
+    assert np.median(err) <= 0.1, np.median(err)
+    assert np.percentile(err, 95) <= 0.5, np.percentile(err, 95)
+    assert all(r.n >= 60 and not r.lost and r.locked for r, _ in results)
+    # desired positions stay those of the reference view (no drift of the lock)
+    res, _ = results[-1]
+    assert np.median(gt.desired_errors(trk, 99, res)) < 0.1
+
+
+def test_homography_maps_reference_to_current(roll_run):
+    trk, gt, results, _ = roll_run
+    worst = max(gt.homography_error(r, i) for i, (r, _) in enumerate(results))
+    assert worst < 0.5, worst
+    # for pure rotation the normalized homography is the rotation R_ref<-cur (zoom aside)
+    res, _ = results[0]
+    np.testing.assert_allclose(res.H_cur_to_ref, np.eye(3), atol=1e-12)
+
+
+def test_result_fields_are_consistent(roll_run):
+    trk, _, results, _ = roll_run
+    res, _ = results[50]
+    n = res.n
+    assert res.ids.shape == (n,) and res.ids.dtype == np.int64 and len(set(res.ids)) == n
+    assert res.xy_norm.shape == res.xy_desired_norm.shape == (n, 2)
+    assert res.px.shape == (n, 2) and res.px.dtype == np.float32
+    np.testing.assert_allclose(MODEL.undistort_points(res.px.astype(np.float64)), res.xy_norm,
+                               atol=2e-6)
+    np.testing.assert_allclose(res.error_norm, res.xy_norm - res.xy_desired_norm)
+    assert res.n_inliers == n and res.index == 50 and res.t_capture_s == pytest.approx(50 / 45)
+    t = res.times
+    assert t.total_ms >= t.flow_ms + t.model_ms + t.refine_ms > 0
+    # the controller's view: e = s - s* maps through H to zero (features obey the model)
+    back = cv2.perspectiveTransform(res.xy_norm.reshape(-1, 1, 2), res.H_cur_to_ref)
+    assert np.abs(back.reshape(-1, 2) - res.xy_desired_norm).max() * MODEL.fx < 0.5
+
+
+def test_without_refinement_lk_drifts(view):
+    """Why the patch refinement exists: frame-to-frame LK alone accumulates its rotation bias."""
+    poses = roll_sequence(40)
+    frames = [view.render(R, s) for R, s in poses]
+    gt = GroundTruth(view, poses)
+    results = run(tracker(tracker__refine_patch_px=0), frames, gt)
+    err = np.concatenate([e for _, e in results[1:]])
+    assert np.median(err) > 0.3
+
+
+def test_resize_path_for_non_half_processing_size(view):
+    """480x320 processing goes through cv2.resize; pixels map back to capture pixels exactly."""
+    poses = [(rot(0.2 * i, 0.1 * i, 0.5 * i), 1.0) for i in range(15)]
+    frames = [view.render(R, s) for R, s in poses]
+    trk = tracker(processing__width=480, processing__height=320)
+    assert trk.down.method == "resize"
+    gt = GroundTruth(view, poses)
+    results = run(trk, frames, gt)
+    err = np.concatenate([e for _, e in results[1:]])
+    assert np.median(err) < 0.1 and np.percentile(err, 95) < 0.5
+
+
+# ------------------------------------------------------------------------------- outliers
+
+def test_moving_object_features_rejected(view):
+    """A textured block sliding across the view: its features are outliers and are dropped."""
+    poses = [(rot(0.3 * i, -0.2 * i, 0.4 * i), 1.0) for i in range(20)]
+    block = RotatingView(MODEL, seed=9).tex[:120, :120]
+    # the block moves 3 px/frame right and 2 px/frame up relative to the scene behind it
+    scene_shift = view.map_px(np.array([[345.0, 245.0]]), *poses[0], *poses[1])[0] - (345, 245)
+    vx, vy = scene_shift + (3.0, -2.0)
+    frames, boxes = [], []
+    for i, (R, s) in enumerate(poses):
+        img = view.render(R, s)
+        x, y = int(round(270 + vx * i)), int(round(200 + vy * i))
+        img[y:y + 120, x:x + 120] = block
+        frames.append(img)
+        boxes.append((x, y))
+    gt = GroundTruth(view, poses)
+    trk = tracker()
+    results = run(trk, frames, gt)
+
+    def on_block(res, i, margin=4):
+        x, y = boxes[i]
+        p = res.px
+        return ((p[:, 0] > x + margin) & (p[:, 0] < x + 120 - margin) & (p[:, 1] > y + margin)
+                & (p[:, 1] < y + 120 - margin))
+    first, _ = results[0]
+    assert on_block(first, 0).sum() >= 5                   # the block did give features
+    assert trk.last.n >= 60
+    for i in range(5, 20):
+        res, err = results[i]
+        born_before = np.array([gt.birth[f][0] < i for f in res.ids.tolist()])
+        # no feature that has lived through one motion is on the block
+        assert not np.any(on_block(res, i) & born_before), i
+        # scene features are accurate, except those the block's edge is covering: they drift
+        # until off the model by refine_threshold_px (processing px: x2 in capture px)
+        e = err[born_before]
+        assert np.median(e) < 0.1 and (e < 0.5).mean() > 0.9, (i, np.median(e))
+        assert e.max() < 2 * CFG.tracker.refine_threshold_px + 0.5, (i, e.max())
+        assert gt.homography_error(res, i) < 0.5
+
+
+# ------------------------------------------------------------------------------- re-init
+
+def test_occlusion_replenish_and_no_drift(view):
+    """Half the image covered for 10 frames: new features get correct desired positions."""
+    n = 45
+    poses = [(rot(4 * math.sin(i / 9), 3 * math.sin(i / 13), 6 * math.sin(i / 11)), 1.0)
+             for i in range(n)]
+    frames = []
+    for i, (R, s) in enumerate(poses):
+        img = view.render(R, s)
+        if 10 <= i < 20:
+            img[:, :320] = 30                                # a hand over the left half
+        frames.append(img)
+    trk = tracker(tracker__redetect_below=70)
+    gt = GroundTruth(view, poses)
+    results = run(trk, frames, gt)
+    ref_ids = results[0][0].ids.copy()
+    ref_desired = dict(zip(ref_ids.tolist(), results[0][0].xy_desired_norm.copy()))
+    during = [r for r, _ in results[10:20]]
+    assert min(r.n_inliers for r in during) < 70             # features were lost ...
+    assert sum(r.n_new for r in during) > 0                  # ... and replenished meanwhile
+    assert sum(r.n_new for r, _ in results[20:]) > 0         # and again once uncovered
+    final, err = results[-1]
+    assert final.locked and not final.lost and trk.locks == 1 and trk.relocks == 0
+    new = np.array([f not in ref_desired for f in final.ids.tolist()])
+    assert new.sum() >= 20
+    de = gt.desired_errors(trk, n - 1, final)
+    assert np.median(de[new]) < 0.2 and de[new].max() < 0.5, (np.median(de[new]), de[new].max())
+    assert np.median(err) < 0.1 and err.max() < 0.5
+    # the reference is unchanged: surviving original features keep their exact s*
+    for fid, d in zip(final.ids.tolist(), final.xy_desired_norm):
+        if fid in ref_desired:
+            np.testing.assert_array_equal(d, ref_desired[fid])
+    # in every frame, the features tracked for a few frames agree with the true reference
+    # (all but those the occluder's edge is covering right now, which drift until dropped)
+    for i in range(1, n):
+        res, _ = results[i]
+        old = np.array([gt.birth[f][0] == 0 or gt.birth[f][0] <= i - 3 for f in res.ids.tolist()])
+        de = gt.desired_errors(trk, i, res)[old]
+        assert old.sum() >= 20 and np.median(de) < 0.1 and np.percentile(de, 95) < 0.5, i
+        assert de.max() < 2 * CFG.tracker.refine_threshold_px + 0.5, i
+    assert gt.homography_error(final, n - 1) < 0.5
+
+
+def test_lock_relock_unlock_and_loss(view):
+    frames = [view.render(rot(0.3 * i, 0, 0.5 * i)) for i in range(6)]
+    trk = tracker()
+    with pytest.raises(LockError, match="no frame tracked yet"):
+        trk.lock()
+    r0 = trk.update(frames[0])
+    assert not r0.locked and r0.n > 50
+    r = trk.lock()
+    assert r.locked and trk.locks == 1 and np.array_equal(r.xy_norm, r.xy_desired_norm)
+    with pytest.raises(LockError, match="already locked; call relock"):
+        trk.lock()
+    r2 = trk.update(frames[2])
+    desired_before = dict(zip(r2.ids.tolist(), r2.xy_desired_norm))
+    # a blank frame: everything is lost, the reference is not reset silently
+    blank = trk.update(np.full((480, 640), 128, np.uint8))
+    assert blank.lost and blank.locked and blank.n_inliers < CFG.tracker.min_features
+    for fid, d in zip(blank.ids.tolist(), blank.xy_desired_norm):
+        np.testing.assert_array_equal(d, desired_before[fid])
+    assert trk.relocks == 0
+    trk.update(frames[3])
+    r3 = trk.relock()                                         # explicit, counted
+    assert trk.relocks == 1 and r3.relocks == 1 and r3.n >= CFG.detector.min_acquire
+    np.testing.assert_allclose(r3.xy_desired_norm, r3.xy_norm)
+    r4 = trk.update(frames[4])
+    assert r4.locked and not r4.lost and r4.relocks == 1
+    trk.unlock()
+    assert not trk.update(frames[5]).locked
+
+
+def test_lock_refused_without_texture():
+    trk = tracker()
+    trk.update(np.full((480, 640), 90, np.uint8))
+    with pytest.raises(LockError, match=r"0 features in the detection region, need "
+                                        r"detector.min_acquire = 8"):
+        trk.lock()
+
+
+def test_bad_frames_one_line_errors():
+    trk = tracker()
+    with pytest.raises(VisionError) as exc:
+        trk.update(Frame(np.zeros((240, 320), np.uint8), 0.0, 7))
+    assert str(exc.value) == ("frame 7: expected 640x480 (camera.width x camera.height), "
+                              "got 320x240")
+    with pytest.raises(VisionError, match="expected a uint8 greyscale"):
+        trk.update(np.zeros((480, 640, 3), np.uint8))
+    with pytest.raises(VisionError, match="tracker.refine_patch_px: expected 0"):
+        tracker(tracker__refine_patch_px=2)
+
+
+# ------------------------------------------------------------------------------- detector
+
+def _det(**kw):
+    return CornerDetector(DetectorConfig(**kw), (320, 240))
+
+
+def _textured(seed=3):
+    return cv2.pyrDown(RotatingView(MODEL, seed=seed).render(np.eye(3)))
+
+
+def test_grid_spreads_corners_over_buckets():
+    img = _textured()
+    # a high-contrast checkerboard in the top-left corner would take every slot without buckets
+    y, x = np.mgrid[0:60, 0:80]
+    img[40:100, 40:120] = ((x // 6 + y // 6) % 2 * 80 + 80).astype(np.uint8)
+    kw = dict(max_corners=32, region=1.0, quality_level=0.01, min_distance_px=4)
+    bunched = _det(grid=(1, 1), **kw).detect(img, 32)
+    spread = _det(grid=(4, 4), **kw).detect(img, 32)
+    in_board = lambda p: ((p[:, 0] > 38) & (p[:, 0] < 122) & (p[:, 1] > 38) & (p[:, 1] < 102)).sum()
+    assert len(bunched) == len(spread) == 32
+    assert in_board(bunched) >= 10                      # 6 % of the area, 30+ % of the corners
+    cells = np.histogram2d(spread[:, 0], spread[:, 1], bins=(4, 4), range=((0, 320), (0, 240)))[0]
+    np.testing.assert_array_equal(cells, np.full((4, 4), 2))
+    assert in_board(spread) <= 6
+
+
+@pytest.mark.parametrize("kw,box", [(dict(region=0.5), (80, 60, 240, 180)),
+                                    (dict(region_px=50), (135, 95, 185, 145))])
+def test_detection_region(kw, box):
+    pts = _det(max_corners=50, **kw).detect(_textured(), 50)
+    x0, y0, x1, y1 = box
+    s = DetectorConfig().subpix_window_px                  # cornerSubPix may move this far
+    assert len(pts) >= 10
+    assert pts[:, 0].min() >= x0 - s and pts[:, 0].max() <= x1 + s
+    assert pts[:, 1].min() >= y0 - s and pts[:, 1].max() <= y1 + s
+    raw = _det(max_corners=50, subpix=False, **kw).detect(_textured(), 50)
+    assert raw[:, 0].min() >= x0 and raw[:, 0].max() < x1 and raw[:, 1].min() >= y0
+    assert raw[:, 1].max() < y1 and np.all(raw == np.round(raw))
+
+
+def test_mask_file_region_and_avoidance(tmp_path):
+    mask = np.zeros((480, 640), np.uint8)                   # any size: resized to processing
+    mask[:, 320:] = 255
+    p = tmp_path / "mask.png"
+    cv2.imwrite(str(p), mask)
+    det = _det(max_corners=60, mask_file=str(p), min_distance_px=6)
+    img = _textured()
+    pts = det.detect(img, 60)
+    assert len(pts) > 20 and pts[:, 0].min() >= 159
+    again = det.detect(img, 60, avoid_px=pts)
+    if len(again):
+        d = np.linalg.norm(again[:, None] - pts[None], axis=2).min(1)
+        assert d.min() >= 5.0
+    bad = tmp_path / "bad.png"
+    bad.write_text("nope")
+    with pytest.raises(VisionError) as exc:
+        _det(mask_file=str(bad))
+    assert str(exc.value).startswith(f"{bad}: detector.mask_file: expected a greyscale image")
+
+
+@pytest.mark.parametrize("method", ["shi-tomasi", "harris"])
+def test_subpixel_corners_on_a_checkerboard(method):
+    sq, off = 20, (7.0, 5.0)
+    y, x = np.mgrid[0:240, 0:320]
+    img = (((x - off[0]) // sq + (y - off[1]) // sq) % 2 * 160 + 40).astype(np.uint8)
+    img = cv2.GaussianBlur(img, (0, 0), 1.0)
+    det = _det(method=method, max_corners=40, region=0.7, quality_level=0.05,
+               min_distance_px=8, subpix_window_px=4)
+    pts = det.detect(img, 40)
+    assert len(pts) >= 20
+    # true corners at offset + k*sq - 0.5 (between pixels)
+    fx = (pts[:, 0] - off[0] + 0.5) / sq
+    fy = (pts[:, 1] - off[1] + 0.5) / sq
+    dev = np.maximum(np.abs(fx - np.round(fx)), np.abs(fy - np.round(fy))) * sq
+    assert np.median(dev) < 0.05 and dev.max() < 0.2
+
+
+def test_downsampler_methods():
+    img = np.random.default_rng(0).integers(0, 255, (480, 640), dtype=np.uint8)
+    d = Downsampler((640, 480), (320, 240))
+    a, b = d(img), d(img)
+    assert d.method == "pyrdown" and a is not b and a.shape == (240, 320)
+    np.testing.assert_array_equal(a, cv2.pyrDown(img))
+    same = Downsampler((640, 480), (640, 480))
+    assert same.method == "none" and same(img) is img
+    r = Downsampler((640, 480), (480, 320))
+    assert r.method == "resize" and r.pixel_offset == 0.5
+    p = np.array([[10.0, 20.0]])
+    np.testing.assert_allclose(r.to_processing(r.to_capture(p)), p, atol=1e-5)
+    np.testing.assert_allclose(d.to_capture(p), [[20.0, 40.0]])
