@@ -64,6 +64,10 @@ def build_parser() -> argparse.ArgumentParser:
     from .tui import add_cli as add_tui_cli
 
     add_tui_cli(sub)
+
+    from .calibrate import add_cli as add_calibrate_cli
+
+    add_calibrate_cli(sub)
     return parser
 
 
