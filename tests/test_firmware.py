@@ -8,6 +8,7 @@ skipped with the reason. Build outputs go to firmware/arduino/build/.
 
 from __future__ import annotations
 
+import asyncio
 import json
 import os
 import re
@@ -440,3 +441,46 @@ def test_firmware_in_the_loop(harness: Harness):
     finally:
         link.close()
     assert harness.proc.poll() is None, "harness exited:\n" + "\n".join(harness.lines[-20:])
+
+
+async def test_firmware_in_the_loop_with_the_host_link(harness: Harness):
+    """The real asyncio SerialLink against the real firmware: handshake, failsafe and
+    calibration push, streaming joint targets (pulses measured on the pins), then the host
+    goes away and a 'home' failsafe slews to the centre at a quarter of the speed."""
+    import numpy as np
+
+    from gimbal_vbac.config import SerialConfig, ServoConfig
+    from gimbal_vbac.link import SerialLink
+
+    servos = (ServoConfig(name="yaw", center_pulse_us=1520.0),
+              ServoConfig(name="pitch", zero_offset_deg=90.0), ServoConfig(name="roll"))
+    cfg = SerialConfig(port=harness.pty, handshake_timeout_s=2.0, heartbeat_interval_s=0.05,
+                       status_interval_s=0.1, host_timeout_ms=300, failsafe_action="home")
+    link = SerialLink(cfg, servos)
+    hello = await link.connect()
+    try:
+        assert hello.protocol_version == 1 and link.stats().fw_version == "0.1.0"
+        await link.enable()
+        q = np.radians([5.0, 95.0, -2.5])          # offsets +100, +100, -50 ticks
+        want = (3040 + 100, 3000 + 100, 3000 - 50)
+        for _ in range(25):
+            assert link.send_joint_targets(q)
+            await asyncio.sleep(0.02)
+        st = await link.get_status()
+        assert st.pulses_ticks == want and st.enabled and not st.failsafe
+        assert st.crc_errors == st.framing_errors == st.dropped == st.out_of_order == 0
+        for ch, t in enumerate(want):
+            assert abs(harness.last_width(ch) - t * CYCLES_PER_TICK) <= CYCLES_PER_US
+        assert 0 < await link.ping(b"fil") < 0.5
+    finally:
+        await link.close()
+    n_before = [len(harness.pulses(ch)) for ch in range(3)]
+    await asyncio.sleep(0.3 + 0.2)             # host_timeout_ms, then a few quarter-speed steps
+    centre = (3040, 3000, 3000)
+    for ch in range(3):
+        _wait_width(harness, ch, centre[ch] * CYCLES_PER_TICK)
+        ws = [want[ch] * CYCLES_PER_TICK] + \
+            [e.width_cycles for e in harness.pulses(ch)[n_before[ch]:]]
+        steps = [abs(b - a) for a, b in zip(ws, ws[1:])]
+        assert max(steps) <= DEFAULT_STEP_TICKS // 4 * CYCLES_PER_TICK + 4, \
+            f"pin {ch}: home failsafe faster than quarter speed: {ws}"
