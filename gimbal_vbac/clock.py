@@ -8,6 +8,8 @@ machine allows, deterministically, in the simulator.
 from __future__ import annotations
 
 import asyncio
+import heapq
+import math
 import time
 from typing import Protocol
 
@@ -32,10 +34,17 @@ class MonotonicClock:
 
 
 class VirtualClock:
-    """Set by the simulator harness; sleeping yields to the event loop but takes no virtual time."""
+    """Virtual time, advanced only by the simulator harness with :meth:`set`.
+
+    ``sleep`` waits until the harness has moved the clock past the deadline, so timers
+    (heartbeats, status polls, back-off) fire at the same virtual times in every run:
+    a simulation is deterministic however fast the machine is.
+    """
 
     def __init__(self, t0: float = 0.0):
         self._t = float(t0)
+        self._waiters: list[tuple[float, int, asyncio.Future]] = []
+        self._count = 0
 
     def now(self) -> float:
         return self._t
@@ -44,6 +53,22 @@ class VirtualClock:
         if t < self._t:
             raise ValueError(f"virtual clock cannot go back: {t} < {self._t}")
         self._t = float(t)
+        while self._waiters and self._waiters[0][0] <= self._t:
+            _, _, fut = heapq.heappop(self._waiters)
+            if not fut.done():
+                fut.set_result(None)
+
+    def next_deadline(self) -> float:
+        """Earliest pending sleep deadline (inf when nobody sleeps)."""
+        while self._waiters and self._waiters[0][2].done():
+            heapq.heappop(self._waiters)
+        return self._waiters[0][0] if self._waiters else math.inf
 
     async def sleep(self, seconds: float) -> None:
-        await asyncio.sleep(0)
+        if seconds <= 0:
+            await asyncio.sleep(0)
+            return
+        fut = asyncio.get_running_loop().create_future()
+        self._count += 1
+        heapq.heappush(self._waiters, (self._t + seconds, self._count, fut))
+        await fut

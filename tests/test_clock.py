@@ -1,0 +1,37 @@
+import asyncio
+
+import pytest
+
+from gimbal_vbac.clock import MonotonicClock, VirtualClock
+
+
+async def test_virtual_sleep_wakes_in_deadline_order():
+    clock = VirtualClock()
+    woke = []
+
+    async def sleeper(name, d):
+        await clock.sleep(d)
+        woke.append((name, clock.now()))
+
+    tasks = [asyncio.create_task(sleeper("b", 0.2)), asyncio.create_task(sleeper("a", 0.1))]
+    await asyncio.sleep(0)
+    assert clock.next_deadline() == pytest.approx(0.1)
+    clock.set(0.15)
+    await asyncio.sleep(0)
+    assert woke == [("a", 0.15)]
+    clock.set(1.0)
+    await asyncio.gather(*tasks)
+    assert woke == [("a", 0.15), ("b", 1.0)]
+
+
+def test_virtual_clock_never_goes_back():
+    clock = VirtualClock(2.0)
+    with pytest.raises(ValueError, match="cannot go back"):
+        clock.set(1.0)
+
+
+async def test_monotonic_clock_sleeps():
+    c = MonotonicClock()
+    t0 = c.now()
+    await c.sleep(0.01)
+    assert c.now() - t0 >= 0.009
