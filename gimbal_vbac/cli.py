@@ -68,6 +68,10 @@ def build_parser() -> argparse.ArgumentParser:
     from .calibrate import add_cli as add_calibrate_cli
 
     add_calibrate_cli(sub)
+
+    from .simtarget import add_cli as add_simtarget_cli
+
+    add_simtarget_cli(sub)
     return parser
 
 

@@ -627,6 +627,11 @@ def _cross_checks(cfg: Config) -> list[tuple[str, str]]:
     if cfg.serial.baud == 1200:
         out.append(("serial.baud", "expected any rate but 1200 (1200 baud resets the ATmega32U4 "
                                    "into its bootloader), got 1200"))
+    if cfg.serial.heartbeat_interval_s * 1000.0 >= cfg.serial.host_timeout_ms:
+        out.append(("serial.heartbeat_interval_s",
+                    f"expected a period shorter than serial.host_timeout_ms "
+                    f"({cfg.serial.host_timeout_ms} ms), or an idle host trips the firmware "
+                    f"failsafe, got {cfg.serial.heartbeat_interval_s:g} s"))
     if cfg.serial.reconnect_backoff_max_s < cfg.serial.reconnect_backoff_min_s:
         out.append(("serial.reconnect_backoff_max_s", "expected a value >= reconnect_backoff_min_s"))
     if cfg.camera.reopen_backoff_max_s < cfg.camera.reopen_backoff_min_s:

@@ -36,6 +36,7 @@ from typing import Callable, Optional
 import numpy as np
 
 from . import protocol as P
+from .clock import Clock, MonotonicClock
 from .config import SerialConfig, ServoConfig
 
 __all__ = ["LinkError", "Port", "open_port", "open_sim_port", "SerialLink", "LinkStats",
@@ -174,6 +175,19 @@ def open_port(url: str, baud: int = 115200) -> Port:
         raise LinkError(f"cannot open {url}: {_serial_reason(exc)}") from None
     fd = ser.fileno()
     return Port(url, fd, ser.close, is_tty=not scheme)
+
+
+async def _wait_event(event: asyncio.Event, clock: Clock, timeout_s: float) -> None:
+    """Wait until ``event`` is set or ``timeout_s`` has passed on ``clock``."""
+    if event.is_set():
+        return
+    waiter = asyncio.ensure_future(event.wait())
+    sleeper = asyncio.ensure_future(clock.sleep(timeout_s))
+    try:
+        await asyncio.wait((waiter, sleeper), return_when=asyncio.FIRST_COMPLETED)
+    finally:
+        waiter.cancel()
+        sleeper.cancel()
 
 
 def _serial_reason(exc: Exception) -> str:
@@ -316,7 +330,7 @@ class _Connection:
         self.lost_reason = ""
         self.writer_on = False
         self.poll_handle: Optional[asyncio.TimerHandle] = None
-        self.t_last_rx = time.monotonic()
+        self.t_last_rx = link.clock.now()
         self.t_last_tx = 0.0
         self.loop.add_reader(port.fd, self._on_readable)
 
@@ -382,7 +396,7 @@ class _Connection:
                             old[1].set_exception(LinkError("sequence number reused"))
                         self.pending[seq] = (entry.msg.TYPE, entry.future, time.monotonic())
                 st.bytes_sent += n
-                self.t_last_tx = time.monotonic()
+                self.t_last_tx = self.link.clock.now()
                 self.out = self.out[n:]
                 if self.out:
                     self._want_writable(True)
@@ -416,7 +430,7 @@ class _Connection:
             return
         st = self.link._stats
         st.bytes_received += len(data)
-        self.t_last_rx = time.monotonic()
+        self.t_last_rx = self.link.clock.now()
         for item in self.decoder.feed(data):
             if isinstance(item, P.FrameError):
                 if item.kind == "crc":
@@ -487,7 +501,7 @@ class SerialLink:
 
     def __init__(self, serial: SerialConfig, servos: tuple[ServoConfig, ...], *,
                  opener: Callable[[str, int], Port] = open_port,
-                 reply_timeout_s: float = REPLY_TIMEOUT_S):
+                 reply_timeout_s: float = REPLY_TIMEOUT_S, clock: Optional[Clock] = None):
         if len(servos) != P.SERVO_COUNT:
             raise ValueError(f"expected {P.SERVO_COUNT} servo configs, got {len(servos)}")
         if serial.heartbeat_interval_s * 1000.0 >= serial.host_timeout_ms:
@@ -497,6 +511,10 @@ class SerialLink:
                              f"({serial.host_timeout_ms} ms)")
         self.cfg = serial
         self.servos = tuple(servos)
+        # Heartbeats, status polls, the silence check and reconnect back-off run on this clock
+        # (virtual in the simulator, so they fire at the same simulated times in every run);
+        # reply timeouts stay on the wall clock: a peer that does not answer is a real stall.
+        self.clock: Clock = clock or MonotonicClock()
         self._opener = opener
         self.reply_timeout_s = reply_timeout_s
         self._seq = 0
@@ -846,7 +864,7 @@ class SerialLink:
                 self._connected_evt.clear()
                 log.warning("%s: link lost: %s; reconnecting", conn.port.name, conn.lost_reason)
                 backoff = self.cfg.reconnect_backoff_min_s
-            await asyncio.sleep(backoff)
+            await self.clock.sleep(backoff)
             try:
                 await self._open_and_setup()
             except LinkError as exc:
@@ -864,7 +882,7 @@ class SerialLink:
                             4 * cfg.heartbeat_interval_s)
         t_status = -math.inf
         while not conn.lost.is_set():
-            now = time.monotonic()
+            now = self.clock.now()
             if now - conn.t_last_rx > silence_limit:
                 conn.mark_lost(f"no frame from the firmware for {silence_limit:.1f} s")
                 break
@@ -883,10 +901,7 @@ class SerialLink:
             except LinkError:
                 pass
             wake = min(t_status + cfg.status_interval_s, conn.t_last_tx + cfg.heartbeat_interval_s)
-            try:
-                await asyncio.wait_for(conn.lost.wait(), max(0.001, wake - time.monotonic()))
-            except asyncio.TimeoutError:
-                pass
+            await _wait_event(conn.lost, self.clock, max(0.001, wake - self.clock.now()))
 
     def _fire(self, conn: _Connection, msg: P.Message) -> None:
         """Send a request whose reply is handled by _on_message; count a missing reply."""
