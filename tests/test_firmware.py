@@ -240,6 +240,11 @@ class Harness:
         self._thread = threading.Thread(target=self._read, daemon=True)
         self._thread.start()
 
+    def resets(self) -> list[float]:
+        """Simulated times (ms) of resets after start-up (watchdog)."""
+        with self._lock:
+            return [float(x.split()[1]) for x in self.lines if x.startswith("reset ")]
+
     def _read(self) -> None:
         for line in self.proc.stdout:
             line = line.rstrip()
@@ -484,3 +489,35 @@ async def test_firmware_in_the_loop_with_the_host_link(harness: Harness):
         steps = [abs(b - a) for a, b in zip(ws, ws[1:])]
         assert max(steps) <= DEFAULT_STEP_TICKS // 4 * CYCLES_PER_TICK + 4, \
             f"pin {ch}: home failsafe faster than quarter speed: {ws}"
+
+
+def test_watchdog_resets_a_hung_loop(avr_builds):
+    """A test build whose main loop hangs 600 ms after reset: the 250 ms watchdog resets it,
+    and the firmware comes back disabled, without pulses, as a new session."""
+    _require("the watchdog test in simavr", _missing_sim())
+    _make("sim", "uart-hangtest")
+    h = Harness(BUILD / "gimbal_fw_uart_hang.elf")
+    link = RawLink(h.pty)
+    try:
+        assert isinstance(link.request(P.Hello(P.PROTOCOL_VERSION), timeout=2.0), P.HelloReply)
+        assert link.request(P.Enable()) == P.Ack(P.Enable.TYPE)
+        for _ in range(10):
+            link.send(P.SetTargets((400, 0, 0)))
+            time.sleep(0.02)
+        deadline = time.monotonic() + 3.0
+        while not h.resets() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        (t_reset, *_) = h.resets() or [None]
+        assert t_reset is not None, "no watchdog reset:\n" + "\n".join(h.lines[-20:])
+        # hang at 600 ms (first main loop pass after it), watchdog 250 ms (simavr's WDT
+        # oscillator model, like the chip's, is nominal)
+        print(f"watchdog reset at {t_reset:.1f} ms (hang at 600 ms)")
+        assert 600 + 250 * 0.8 <= t_reset <= 600 + 250 * 1.3
+        time.sleep(0.1)
+        for ch in range(3):
+            ev = h.pulses(ch)
+            assert ev and ev[-1].width_cycles is None, f"pin {ch} still pulsing after reset"
+        assert all(e.t_ms <= t_reset + 30 for ch in range(3) for e in h.pulses(ch))
+    finally:
+        link.close()
+        h.stop()

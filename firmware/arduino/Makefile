@@ -10,6 +10,7 @@
 #                         fuzz loop build/fuzz_core
 #   make test             host-test, then run both (needs python3 for the JSON conversion)
 #   make sim              simavr harness: build/harness
+#   make uart-hangtest    test-only UART build whose loop hangs (watchdog test in simavr)
 #   make flash PORT=/dev/ttyACM0   flash over the Caterina bootloader (avr109), see README.md
 #   make size             flash/RAM use of both AVR builds
 #   make clean
@@ -112,6 +113,18 @@ $(BUILD)/uart/gimbal_fw.o: gimbal_fw.cpp fw_core.h
 
 $(BUILD)/gimbal_fw_uart.elf: $(BUILD)/uart/gimbal_fw.o $(BUILD)/uart/fw_core.o
 	$(AVR_CC) $(AVR_LDFLAGS) -o $@ $^
+
+# Test-only variant whose main loop hangs 600 ms after reset: the FIL test checks that the
+# watchdog resets it (and that the pulses stop). Never flash this one.
+$(BUILD)/hang/gimbal_fw.o: gimbal_fw.cpp fw_core.h
+	@mkdir -p $(@D)
+	$(AVR_CXX) -c $(AVR_CXXFLAGS) $(OUR_WARN) -DGIMBAL_UART -DGIMBAL_TEST_HANG_MS=600u $< -o $@
+
+$(BUILD)/gimbal_fw_uart_hang.elf: $(BUILD)/hang/gimbal_fw.o $(BUILD)/uart/fw_core.o
+	$(AVR_CC) $(AVR_LDFLAGS) -o $@ $^
+
+.PHONY: uart-hangtest
+uart-hangtest: $(BUILD)/gimbal_fw_uart_hang.elf
 
 # --- size: flash = .text + .data (initialisers live in flash), RAM = .data + .bss + .noinit ---
 define report_size

@@ -19,7 +19,8 @@
  *   GIMBAL_UART     hardware USART1 (RX = PD2 = D0, TX = PD3 = D1) at 115200 baud, for
  *                   simavr, which cannot emulate the 32U4's USB. Own main(), no Arduino core.
  *
- * Status LED on D13 (PC7): off = disabled, on = enabled, blinking 5 Hz = failsafe latched.
+ * Status LED on D13 (PC7): off = disabled, on = enabled, blinking 5 Hz = failsafe latched,
+ * flickering 10 Hz for the first second after a watchdog reset.
  */
 #include <avr/eeprom.h>
 #include <avr/interrupt.h>
@@ -93,8 +94,9 @@ static volatile uint8_t period_pending;
 
 ISR(TIMER1_OVF_vect)
 {
-    /* Runs at TOP, once per 20 ms: one slew step. The OCRs written here are loaded at the next
-     * BOTTOM-of-period update, i.e. they shape the next pulse, whole. */
+    /* Runs at TOP, once per 20 ms: one slew step. In fast PWM the OCR1x buffers are loaded at
+     * BOTTOM, one tick after TOP and before this code gets to write them, so what is written
+     * here shapes the next pulse, as a whole. */
     if (in_core) {
         period_pending = 1;
         return;
@@ -309,7 +311,9 @@ extern "C" void early_wdt_off(void)
 static void led_update(void)
 {
     uint8_t on;
-    if (core.failsafe) {
+    if ((reset_cause & (1 << WDRF)) && core.next_period_ms < 1000u) {
+        on = (uint8_t)((core.next_period_ms / 50u) & 1u); /* 10 Hz for 1 s: watchdog reset */
+    } else if (core.failsafe) {
         on = (uint8_t)((core.next_period_ms / 100u) & 1u); /* 5 Hz */
     } else {
         on = core.enabled;
@@ -334,6 +338,13 @@ static void fw_setup(void)
 static void fw_loop(void)
 {
     uint8_t buf[32];
+#ifdef GIMBAL_TEST_HANG_MS
+    /* Test build only (make uart-hangtest): hang the main loop to prove the watchdog. */
+    if (core.now_ms >= GIMBAL_TEST_HANG_MS) {
+        for (;;) {
+        }
+    }
+#endif
     if (!link_bootloader_requested()) {
         wdt_reset();
     }

@@ -174,6 +174,23 @@ static int patch_timer1(const char *mcu)
     return 0;
 }
 
+/* Report resets after start-up (the watchdog's, in practice). */
+static void (*core_reset)(struct avr_t *);
+static int started;
+
+static void on_reset(struct avr_t *a)
+{
+    if (core_reset) {
+        core_reset(a);
+    }
+    if (started) {
+        printf("reset %.3f\n", t_ms(a->cycle));
+        for (int i = 0; i < 3; ++i) {
+            pins[i].high = 0; /* a reset makes the pins inputs: the pulse in flight is cut */
+        }
+    }
+}
+
 static void on_signal(int sig)
 {
     (void)sig;
@@ -242,6 +259,10 @@ int main(int argc, char **argv)
         avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('B'), 5 + i),
                                 pin_changed, &pins[i]);
     }
+
+    core_reset = avr->reset;
+    avr->reset = on_reset;
+    started = 1;
 
     signal(SIGINT, on_signal);
     signal(SIGTERM, on_signal);
