@@ -170,8 +170,10 @@ class TrackerConfig:
     epsilon: float = opt(0.03, "LK convergence threshold.", unit="px", gt=0, le=10)
     fb_threshold_px: float = opt(1.0, "Forward-backward error above which a track is dropped.",
                                  unit="px", gt=0, le=100)
-    ransac_threshold_px: float = opt(2.0, "Homography reprojection error above which a track is "
-                                          "an outlier.", unit="px", gt=0, le=100)
+    ransac_threshold_px: float = opt(2.0, "RANSAC threshold for the LK tracks: of the frame-to-frame "
+                                          "similarity that shapes the refinement patches, and of "
+                                          "the homography when refinement is off.", unit="px",
+                                     gt=0, le=100)
     min_features: int = opt(6, "Below this many inliers the controller goes to RECOVER.",
                             ge=4, le=5000)
     redetect_below: int = opt(40, "Replenish features when fewer than this are tracked.",
@@ -179,11 +181,11 @@ class TrackerConfig:
     refine_patch_px: int = opt(11, "Side of the birth patch each feature is refined against every "
                                   "frame (drift-free sub-pixel positions); 0 turns refinement off.",
                                unit="px", ge=0, le=31)
-    refine_iterations: int = opt(2, "Gauss-Newton steps of the patch refinement per frame.",
+    refine_iterations: int = opt(1, "Gauss-Newton steps of the patch refinement per frame.",
                                  ge=1, le=20)
-    refine_threshold_px: float = opt(1.0, "Refined position off the final homography (RANSAC on the "
-                                          "refined positions) by more than this: an outlier.",
-                                     unit="px", gt=0, le=100)
+    refine_threshold_px: float = opt(1.0, "RANSAC threshold of the frame's homography, fitted to the "
+                                          "refined positions: features off it by more are "
+                                          "outliers.", unit="px", gt=0, le=100)
     probation_frames: int = opt(5, "Frames a replenished feature is tracked and checked against "
                                    "the homography before it helps estimate it.", ge=0, le=1000)
     min_ncc: float = opt(0.7, "Normalized cross-correlation with the birth patch below which a "

@@ -12,25 +12,34 @@ scaled to match, see :meth:`CameraModel.scaled_to`):
    ``cv2.buildOpticalFlowPyramid`` (checked with OpenCV 5.1: "Expected Ptr<cv::UMat> for
    argument 'prevImg'"), so they cannot be shared between passes; skipping the backward
    pyramid is what makes the check cheap (about a third of a full backward pass).
-2. **model**: the surviving points are undistorted to normalized x, y (cv2.undistortPoints;
-   the image is never undistorted) and a RANSAC homography reference -> current is fitted in
-   normalized coordinates (a rotating camera moves image points by H = R up to scale there,
-   distortion or not). Points off it by more than ``tracker.ransac_threshold_px`` are
-   outliers and are dropped.
-3. **refine**: LK from frame to frame has a bias that grows with the rotation between frames
+2. **refine**: LK from frame to frame has a bias that grows with the rotation between frames
    (the patch rotates inside its window), and a bias repeated every frame accumulates into
-   drift. Each feature therefore keeps the patch it was born with; its position is refined
-   against that patch, sampled through the local warp the homography predicts (birth frame ->
-   reference -> current, distortion included), by a few inverse-compositional Gauss-Newton
-   steps on the translation. The error no longer accumulates: the tracked position is
-   measured against the birth patch every frame. Patches whose normalized cross-correlation
-   falls below ``tracker.min_ncc`` are dropped; a second RANSAC homography, on the refined
-   positions with the tighter ``tracker.refine_threshold_px``, is the frame's model, and the
-   features off it are dropped too (a point on a moving object, or being covered by one).
+   drift (about 1.3 px median over the 100-frame roll test without this step). Each feature
+   therefore keeps the patch it was born with, and its LK position is refined against that
+   patch by an inverse-compositional Gauss-Newton step on the translation
+   (``tracker.refine_iterations``), the patch sampled through its local warp: birth frame ->
+   reference -> previous frame (undistort, homographies, distort: one 2x2 map per feature),
+   turned by this frame's image rotation and scale (a RANSAC similarity of the LK
+   displacements, cv2.estimateAffinePartial2D). The error no longer accumulates: each frame
+   measures the position against the birth patch. Patches whose normalized cross-correlation
+   with it falls below ``tracker.min_ncc`` are dropped.
+3. **model**: the refined points are undistorted to normalized x, y (cv2.undistortPoints; the
+   image is never undistorted) and a RANSAC homography reference -> current is fitted in
+   normalized coordinates (a rotating camera moves image points by H = R up to scale there,
+   distortion or not). Points off it by more than ``tracker.refine_threshold_px`` are outliers
+   and are dropped (a point on a moving object, or one being covered by one). Features in
+   their first ``tracker.probation_frames`` frames are checked against the model but do not
+   vote for it: corners on the edge of an occluder must not outvote the scene.
 4. **replenish**: when fewer than ``tracker.redetect_below`` features remain, new corners are
    detected away from the live ones, and each new feature's desired position is its position
-   mapped through the current -> reference homography. The reference itself never changes
-   except by an explicit :meth:`FeatureTracker.lock` / :meth:`FeatureTracker.relock`.
+   mapped back to the reference: through the homography, or through the 4-degree-of-freedom
+   rotation-and-zoom fit of the same features when that explains them as well (it
+   extrapolates to just-uncovered parts of the image where a homography fitted to one side
+   does not). The reference itself never changes except by an explicit
+   :meth:`FeatureTracker.lock` / :meth:`FeatureTracker.relock`.
+
+With ``tracker.refine_patch_px: 0`` steps 2 and 3 become the plain pipeline: RANSAC homography
+on the LK positions with ``tracker.ransac_threshold_px`` (and the drift).
 
 Coordinates: "px" are pixels of the *capture* image (OpenCV convention, (0, 0) is the centre
 of the top-left pixel), distorted, as the camera delivers them; "norm" are undistorted
@@ -192,6 +201,22 @@ def fit_rotation_zoom(ref_xy: np.ndarray, cur_xy: np.ndarray, H0: np.ndarray,
     M = np.diag([s, s, 1.0]) @ R
     res = homography_transform(M, ref_xy) - y
     return M, float(np.sqrt((res ** 2).sum(1).mean()))
+
+
+def similarity_2x2(p: np.ndarray, q: np.ndarray, threshold_px: float = 2.0) -> np.ndarray:
+    """Linear part s R(theta) (2x2) of the similarity taking p (n, 2) to q (n, 2), pixels.
+
+    cv2.estimateAffinePartial2D with RANSAC (no refinement: about 6 us for 100 points), so
+    a minority of outliers does not turn it. Identity when it cannot be estimated.
+    """
+    if len(p) < 3:
+        return np.eye(2)
+    M, _ = cv2.estimateAffinePartial2D(np.asarray(p, np.float32), np.asarray(q, np.float32),
+                                       method=cv2.RANSAC, ransacReprojThreshold=threshold_px,
+                                       refineIters=0)
+    if M is None or not np.all(np.isfinite(M)):
+        return np.eye(2)
+    return M[:, :2]
 
 
 # -------------------------------------------------------------------------------------------
@@ -450,6 +475,7 @@ class FeatureTracker:
         self._next_id = 0
         self._prev: np.ndarray | None = None
         self._H_ref2cur = np.eye(3)
+        self._H_prev = np.eye(3)
         self._locked = False
         self._locks = 0
         self._relocks = 0
@@ -574,6 +600,7 @@ class FeatureTracker:
         """Floating reference := this frame; detect a fresh feature set."""
         self._feat = _Features.empty(self._patch ** 2)
         self._H_ref2cur = np.eye(3)
+        self._H_prev = np.eye(3)
         pts = self.detector.detect(proc, self.det_cfg.max_corners)
         if len(pts):
             self._add(proc, pts, np.eye(3), reference=True)
@@ -699,40 +726,35 @@ class FeatureTracker:
         # (keep() returns the same object when nothing is dropped: no copies in the usual case)
         f = f.keep(good)
         q = q[good]
-        xy = self.camera.undistort_points(q)
-        H, inl = self._fit(f, xy, self._usac, cfg.ransac_threshold_px)
-        t2 = time.perf_counter()
-        if H is None:
-            f.pts = q.reshape(-1, 1, 2).astype(np.float32)
-            f.xy = xy.astype(np.float64)
-            self._feat = f
-            times.model_ms = (t2 - t1) * 1e3
-            return None, 0, 0
-        f = f.keep(inl)
-        q = q[inl]
         if self._patch:
-            c, ncc = self._refine(proc, f, q, H)
+            # refine every LK track against its birth patch, through the local warps of the
+            # previous frame's homography turned by this frame's image rotation and scale (only
+            # the patch shape depends on them; the translation comes from LK)
+            A = similarity_2x2(p0.reshape(-1, 2)[good], q, cfg.ransac_threshold_px)
+            c, ncc = self._refine(proc, f, q, self._H_ref2cur, A)
             ok = (ncc >= cfg.min_ncc) & self._inside(c)
             f = f.keep(ok)
             c = c[ok]
-            t3 = time.perf_counter()
-            times.refine_ms = (t3 - t2) * 1e3
-            # final model on the refined positions, with the tight threshold
+            t2 = time.perf_counter()
+            times.refine_ms = (t2 - t1) * 1e3
             xy = self.camera.undistort_points(c)
-            H2, inl = self._fit(f, xy, self._usac_fine, cfg.refine_threshold_px)
-            if H2 is not None:
-                H = H2
-                f = f.keep(inl)
-                c = c[inl]
-                xy = xy[inl]
-            times.model_ms = (t2 - t1 + time.perf_counter() - t3) * 1e3
+            H, inl = self._fit(f, xy, self._usac_fine, cfg.refine_threshold_px)
+            times.model_ms = (time.perf_counter() - t2) * 1e3
         else:
             c = q
-            xy = xy[inl]
-            times.model_ms = (t2 - t1) * 1e3
-        f.pts = c.reshape(-1, 1, 2).astype(np.float32)
-        f.xy = xy.astype(np.float64)
+            xy = self.camera.undistort_points(q)
+            H, inl = self._fit(f, xy, self._usac, cfg.ransac_threshold_px)
+            times.model_ms = (time.perf_counter() - t1) * 1e3
+        if H is None:
+            f.pts = c.reshape(-1, 1, 2).astype(np.float32)
+            f.xy = xy.astype(np.float64)
+            self._feat = f
+            return None, 0, 0
+        f = f.keep(inl)
+        f.pts = c[inl].reshape(-1, 1, 2).astype(np.float32)
+        f.xy = xy[inl].astype(np.float64)
         self._feat = f
+        self._H_prev = self._H_ref2cur
         self._H_ref2cur = H
         n_inl = f.n
         n_new = 0
@@ -742,10 +764,14 @@ class FeatureTracker:
             times.replenish_ms = (time.perf_counter() - t5) * 1e3
         return H, n_inl, n_new
 
-    def _refine(self, proc: np.ndarray, f: _Features, q: np.ndarray, H: np.ndarray):
+    def _refine(self, proc: np.ndarray, f: _Features, q: np.ndarray, H: np.ndarray,
+                A: np.ndarray | None = None):
         """Inverse-compositional translation refinement of all features of ``f`` from q.
 
-        Returns (refined centres (n, 2) processing pixels, NCC with the birth patch (n,)).
+        The local map birth patch -> current image of feature i is ``A J_i``, J_i the
+        derivative of birth px -> (undistort, birth -> reference, H) -> distort, A (2x2) an
+        extra image-plane map (the rotation/scale since H's frame). Returns (refined centres
+        (n, 2) processing pixels, NCC with the birth patch (n,)).
         """
         n = f.n
         if n == 0:
@@ -755,14 +781,19 @@ class FeatureTracker:
         J = np.empty((n, 2, 2), np.float32)
         J[:, :, 0] = pa[:, 1] - pa[:, 0]          # d px_cur / d px_birth, x column
         J[:, :, 1] = pa[:, 2] - pa[:, 0]
+        if A is not None:
+            J = np.matmul(A.astype(np.float32), J)
         c = q.astype(np.float32)
         for _ in range(self.cfg.refine_iterations):
             S = self._sample(proc, c, J)
             d = np.matmul(f.G, S[:, :, None])[:, :, 0] - f.b0   # step in birth-patch pixels
             c -= np.matmul(J, d[:, :, None])[:, :, 0]
-        # NCC of the last sampled patch (before its final, sub-pixel step)
-        S -= S.mean(1, keepdims=True)
-        ncc = (S * f.T).sum(1) / np.maximum(np.sqrt((S * S).sum(1)) * f.T_norm, 1e-6)
+        # NCC of the last sampled patch (before its final, sub-pixel step); T is zero-mean
+        m = S.shape[1]
+        ssum = S.sum(1)
+        var = np.einsum("ij,ij->i", S, S) - ssum * ssum / m
+        ncc = np.einsum("ij,ij->i", S, f.T) / np.maximum(np.sqrt(np.maximum(var, 0)) * f.T_norm,
+                                                          1e-6)
         return c, ncc
 
     def _mapping_for_new(self) -> np.ndarray:
@@ -805,6 +836,7 @@ class FeatureTracker:
             # too few features (e.g. lost): detect a fresh set in the current frame
             self._feat = _Features.empty(self._patch ** 2)
             self._H_ref2cur = np.eye(3)
+            self._H_prev = np.eye(3)
             pts = self.detector.detect(proc, self.det_cfg.max_corners)
             if len(pts):
                 self._add(proc, pts, np.eye(3), reference=True)
@@ -818,6 +850,8 @@ class FeatureTracker:
             a = homography_transform(self._H_ref2cur, f.anchor.reshape(-1, 2)).reshape(-1, 3, 2)
             f.anchor = a - a[:, :1] + f.xy[:, None, :]
             f.born[:] = self._frame_no - self.cfg.probation_frames   # all define the reference
+            # keep the motion model: previous frame -> new reference
+            self._H_prev = self._H_prev @ np.linalg.inv(self._H_ref2cur)
         self._H_ref2cur = np.eye(3)
         last = self._last
         return self._result(last.index, last.t_capture_s, np.eye(3), f.n, 0, False,
