@@ -213,6 +213,7 @@ class PulseEvent:
     ch: int
     width_cycles: int | None      # None: the output stopped ("off")
     t_ms: float
+    last_rise_ms: float | None = None   # "off": when the last pulse started (simulated ms)
 
 
 class Harness:
@@ -253,7 +254,8 @@ class Harness:
                 f = line.split()
                 if f[:1] == ["pulse"] and len(f) >= 4:
                     if f[2] == "off":
-                        self.events.append(PulseEvent(int(f[1]), None, float(f[3])))
+                        self.events.append(PulseEvent(int(f[1]), None, float(f[3]),
+                                                      float(f[4])))
                     else:
                         self.events.append(PulseEvent(int(f[1]), int(f[2]), float(f[4])))
 
@@ -396,8 +398,9 @@ def test_firmware_in_the_loop(harness: Harness):
                 f"pin {ch} jumped: widths {ws}"
         assert len(harness.pulses(0)) >= 1000 // DEFAULT_STEP_TICKS   # it took several periods
 
-        # Host silence: 200 ms is within the 250 ms timeout, 320 ms is not.
-        time.sleep(0.2)
+        # Host silence: 150 ms is within the 250 ms timeout (margin for a loaded machine),
+        # 150 + 320 ms is not.
+        time.sleep(0.15)
         st = _status(link)
         assert not st.flags & P.STATUS_FAILSAFE, "failsafe before the 250 ms timeout"
         held = st.pulses_ticks
@@ -422,10 +425,14 @@ def test_firmware_in_the_loop(harness: Harness):
         assert max(steps) <= DEFAULT_STEP_TICKS * CYCLES_PER_TICK + 4, f"jump after clear: {ws}"
         _wait_width(harness, 0, 2000 * CYCLES_PER_TICK)
 
-        # Release failsafe: 100 ms of silence stops the pulses (and disables).
-        assert link.request(P.SetFailsafe(100, P.FailsafeAction.RELEASE)) == \
+        # Release failsafe after the default 250 ms of silence: the pulses stop (disabled).
+        # Timing: the last host frame is a GET_STATUS whose uptime is its arrival (firmware
+        # ms since reset = simulated ms); the failsafe latched within the 20 ms period that
+        # began with the last pulse on the pins.
+        assert link.request(P.SetFailsafe(250, P.FailsafeAction.RELEASE)) == \
             P.Ack(P.SetFailsafe.TYPE)
-        time.sleep(0.25)
+        t_last_frame = _status(link).uptime_ms
+        time.sleep(0.35)
         deadline = time.monotonic() + 1.0
         while time.monotonic() < deadline and \
                 not all(harness.pulses(ch) and harness.pulses(ch)[-1].width_cycles is None
@@ -433,6 +440,14 @@ def test_firmware_in_the_loop(harness: Harness):
             time.sleep(0.02)
         assert all(harness.pulses(ch)[-1].width_cycles is None for ch in range(3)), \
             "pulses still running after a release failsafe"
+        # Bracket: the trigger is at most 20 ms after the start of the last pulse; it may be
+        # up to 0.2 ms before it (a release within 200 us of the period end waits for the next
+        # safe window), and uptime_ms is the arrival time rounded down to the ms.
+        last_rise = max(harness.pulses(ch)[-1].last_rise_ms for ch in range(3))
+        lo, hi = last_rise - t_last_frame - 1.2, last_rise + 20 - t_last_frame
+        print(f"release failsafe latched {lo:.1f}..{hi:.1f} ms after the last host frame "
+              f"(timeout 250 ms)")
+        assert lo <= 250 <= hi, (lo, hi)
         st = _status(link)
         assert st.flags & P.STATUS_FAILSAFE and not st.flags & P.STATUS_ENABLED
         assert link.request(P.Enable()) == P.Nak(P.Enable.TYPE, P.NakCode.STATE)

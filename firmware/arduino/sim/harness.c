@@ -14,8 +14,9 @@
  *   through simavr's port pin IRQs and prints, whenever a pulse width changes,
  *       pulse CH WIDTH_CYCLES PERIOD_CYCLES T_MS
  *   (CH 0..2, widths and periods in CPU cycles of 62.5 ns: 8 cycles = one 0.5 us tick,
- *   T_MS = simulated time of the falling edge) and "pulse CH off T_MS" when a pin has had no
- *   rising edge for 25 ms (outputs released).
+ *   T_MS = simulated time of the falling edge) and "pulse CH off T_MS LAST_RISE_MS" when a
+ *   pin has had no rising edge for 25 ms (outputs released; LAST_RISE_MS: start of the last
+ *   pulse).
  * - Prints "reset T_MS" when the firmware restarts (watchdog), "exit STATE" when simavr stops.
  */
 #define _GNU_SOURCE
@@ -86,7 +87,7 @@ static void check_pins_off(void)
     for (int i = 0; i < 3; ++i) {
         pin_t *p = &pins[i];
         if (p->seen && !p->off_reported && !p->high && avr->cycle - p->rise > PULSE_OFF_CYCLES) {
-            printf("pulse %d off %.3f\n", p->ch, t_ms(avr->cycle));
+            printf("pulse %d off %.3f %.3f\n", p->ch, t_ms(avr->cycle), t_ms(p->rise));
             p->off_reported = 1;
             p->seen = 0; /* the next pulse after release is reported again */
         }
