@@ -5,12 +5,13 @@
  *   - Timer1 fast PWM, mode 14 (TOP = ICR1), prescaler 8: 0.5 us ticks, 20 ms period. The
  *     three servo pulses come straight from OC1A/OC1B/OC1C = PB5/PB6/PB7 = D9/D10/D11, so
  *     serial traffic and interrupts cannot add jitter. OCR1x are double-buffered (loaded at
- *     TOP), so a new pulse width always applies to a whole pulse.
+ *     BOTTOM in fast PWM), so a new pulse width always applies to a whole pulse.
  *   - The Timer1 overflow interrupt runs one servo period of the core (failsafe check + one
  *     slew step) and writes the OCRs (unless the main loop is inside the core just then; it
  *     then runs that period itself on leaving). Only period updates write the OCRs.
- *   - The main loop moves bytes between the link and the core and never blocks: replies go
- *     out only when the link has room for the whole frame, otherwise they are dropped.
+ *   - The main loop moves bytes between the link and the core and never blocks: a reply goes
+ *     out only when the link has room for the whole frame; until then it waits in a small
+ *     queue, where newer replies push out the oldest.
  *   - Hardware watchdog 250 ms, petted by the main loop only.
  *   - EEPROM through avr-libc.
  *
