@@ -13,8 +13,8 @@
  * fed and the clock it is given. fw_advance() moves the clock and runs every 20 ms servo
  * period that ended on the way; fw_period() runs exactly one period (the AVR calls it from
  * the Timer1 overflow interrupt); fw_rx() processes received bytes at the current clock.
- * The caller must not run fw_period() concurrently with the other calls (on the AVR the main
- * loop masks the Timer1 overflow interrupt around them).
+ * The caller must not run fw_period() concurrently with the other calls (on the AVR the
+ * interrupt defers the period to the main loop while the main loop is inside the core).
  */
 #ifndef FW_CORE_H
 #define FW_CORE_H
