@@ -64,7 +64,8 @@ from .config import Config, DetectorConfig, ProcessingConfig, TrackerConfig
 from .frames import Frame
 
 __all__ = ["CornerDetector", "FeatureTracker", "TrackResult", "StageTimes", "VisionError",
-           "LockError", "Downsampler", "homography_transform", "fit_rotation_zoom"]
+           "LockError", "Downsampler", "homography_transform", "fit_rotation_zoom",
+           "similarity_2x2"]
 
 log = logging.getLogger(__name__)
 
@@ -475,7 +476,6 @@ class FeatureTracker:
         self._next_id = 0
         self._prev: np.ndarray | None = None
         self._H_ref2cur = np.eye(3)
-        self._H_prev = np.eye(3)
         self._locked = False
         self._locks = 0
         self._relocks = 0
@@ -600,7 +600,6 @@ class FeatureTracker:
         """Floating reference := this frame; detect a fresh feature set."""
         self._feat = _Features.empty(self._patch ** 2)
         self._H_ref2cur = np.eye(3)
-        self._H_prev = np.eye(3)
         pts = self.detector.detect(proc, self.det_cfg.max_corners)
         if len(pts):
             self._add(proc, pts, np.eye(3), reference=True)
@@ -754,7 +753,6 @@ class FeatureTracker:
         f.pts = c[inl].reshape(-1, 1, 2).astype(np.float32)
         f.xy = xy[inl].astype(np.float64)
         self._feat = f
-        self._H_prev = self._H_ref2cur
         self._H_ref2cur = H
         n_inl = f.n
         n_new = 0
@@ -833,15 +831,16 @@ class FeatureTracker:
         f = self._feat
         proc = self._prev
         if f.n < self.det_cfg.min_acquire:
-            # too few features (e.g. lost): detect a fresh set in the current frame
+            # too few features (e.g. lost): detect a fresh set in the current frame; on
+            # failure everything stays as it was (the old reference is not dropped silently)
+            saved = (self._feat, self._next_id)
             self._feat = _Features.empty(self._patch ** 2)
-            self._H_ref2cur = np.eye(3)
-            self._H_prev = np.eye(3)
             pts = self.detector.detect(proc, self.det_cfg.max_corners)
             if len(pts):
                 self._add(proc, pts, np.eye(3), reference=True)
             f = self._feat
             if f.n < self.det_cfg.min_acquire:
+                self._feat, self._next_id = saved
                 raise LockError(f"{f.n} features in the detection region, need "
                                 f"detector.min_acquire = {self.det_cfg.min_acquire}")
         else:
@@ -850,8 +849,6 @@ class FeatureTracker:
             a = homography_transform(self._H_ref2cur, f.anchor.reshape(-1, 2)).reshape(-1, 3, 2)
             f.anchor = a - a[:, :1] + f.xy[:, None, :]
             f.born[:] = self._frame_no - self.cfg.probation_frames   # all define the reference
-            # keep the motion model: previous frame -> new reference
-            self._H_prev = self._H_prev @ np.linalg.inv(self._H_ref2cur)
         self._H_ref2cur = np.eye(3)
         last = self._last
         return self._result(last.index, last.t_capture_s, np.eye(3), f.n, 0, False,

@@ -1,5 +1,6 @@
 """Vision front end against ground truth: rendered rotations of a textured scene (tests/synthetic.py)."""
 
+import dataclasses
 import math
 from pathlib import Path
 
@@ -12,7 +13,7 @@ from gimbal_vbac.camera_model import load_calibration
 from gimbal_vbac.config import DetectorConfig, load_config, replace_in
 from gimbal_vbac.frames import Frame
 from gimbal_vbac.vision import (CornerDetector, Downsampler, FeatureTracker, LockError,
-                                VisionError)
+                                VisionError, fit_rotation_zoom, similarity_2x2)
 
 REPO = Path(__file__).resolve().parent.parent
 CFG = load_config(REPO / "configs" / "sim.yaml")
@@ -265,12 +266,29 @@ def test_lock_relock_unlock_and_loss(view):
     assert not trk.update(frames[5]).locked
 
 
-def test_lock_refused_without_texture():
+def test_lock_refused_without_texture(view):
     trk = tracker()
     trk.update(np.full((480, 640), 90, np.uint8))
     with pytest.raises(LockError, match=r"0 features in the detection region, need "
                                         r"detector.min_acquire = 8"):
         trk.lock()
+    assert not trk.locked and trk.locks == 0
+    # a failed relock keeps the old reference and its features
+    img = view.render(np.eye(3))
+    trk.update(img)
+    ref = trk.lock()
+    img[:, :320] = 90
+    before = trk.update(img)
+    assert 20 <= before.n < ref.n
+    trk.det_cfg = dataclasses.replace(trk.det_cfg, min_acquire=500)   # cannot be met
+    with pytest.raises(LockError, match="need detector.min_acquire = 500"):
+        trk.relock()
+    assert trk.locked and trk.relocks == 0
+    after = trk.update(img)
+    np.testing.assert_array_equal(after.ids, before.ids)
+    kept = dict(zip(ref.ids.tolist(), ref.xy_desired_norm))
+    for fid, d in zip(after.ids.tolist(), after.xy_desired_norm):
+        np.testing.assert_array_equal(d, kept[fid])
 
 
 def test_bad_frames_one_line_errors():
@@ -375,3 +393,34 @@ def test_downsampler_methods():
     p = np.array([[10.0, 20.0]])
     np.testing.assert_allclose(r.to_processing(r.to_capture(p)), p, atol=1e-5)
     np.testing.assert_allclose(d.to_capture(p), [[20.0, 40.0]])
+
+
+# ------------------------------------------------------------------------------- models
+
+def test_fit_rotation_zoom_recovers_rotation_and_scale():
+    rng = np.random.default_rng(4)
+    x = rng.uniform(-0.4, 0.0, (40, 2))                     # one side of the image only
+    M_true = np.diag([1.08, 1.08, 1.0]) @ rot(6.0, -4.0, 35.0)
+    y = cv2.perspectiveTransform(x.reshape(-1, 1, 2), M_true).reshape(-1, 2)
+    H, _ = cv2.findHomography(x, y, 0)
+    M, rms = fit_rotation_zoom(x, y, H)
+    np.testing.assert_allclose(M, M_true, atol=1e-9)
+    assert rms < 1e-12
+    noisy = y + rng.normal(0, 1e-4, y.shape)                 # 0.05 px at f = 554
+    M2, rms2 = fit_rotation_zoom(x, noisy, H)
+    # far from the points the 4-dof model extrapolates well (this is why new features use it)
+    far = np.array([[0.45, 0.3]])
+    truth = cv2.perspectiveTransform(far.reshape(-1, 1, 2), M_true).reshape(-1, 2)
+    est = cv2.perspectiveTransform(far.reshape(-1, 1, 2), M2).reshape(-1, 2)
+    assert np.linalg.norm(est - truth) * 554 < 0.2 and rms2 * 554 < 0.1
+
+
+def test_similarity_ignores_a_minority_of_outliers():
+    rng = np.random.default_rng(5)
+    p = rng.uniform(0, 320, (100, 2)).astype(np.float32)
+    th, s = math.radians(2.0), 1.01
+    A_true = s * np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]])
+    q = (p @ A_true.T + (4.0, -3.0)).astype(np.float32)
+    q[:15] = p[:15]                                          # static points (an occluder edge)
+    np.testing.assert_allclose(similarity_2x2(p, q), A_true, atol=2e-3)
+    np.testing.assert_array_equal(similarity_2x2(p[:2], q[:2]), np.eye(2))
