@@ -77,6 +77,9 @@ _MIN_PATCH_EIGEN = 1.0
 # homography when its RMS residual is at most this much larger (processing px): it fits as well
 # (so the camera really rotates about its centre and K is right) and extrapolates better.
 _MODEL_SELECT_MARGIN_PX = 0.05
+# The local patch maps are recomputed from the homography every this many frames and carried
+# along by the frame-to-frame similarity in between (their drift stays far below 1 %).
+_J_REFRESH_FRAMES = 4
 # Fixed RNG state of the USAC homography, so runs are reproducible.
 _USAC_SEED = 12345
 
@@ -398,6 +401,7 @@ class _Features:
     T: np.ndarray          # (N, P*P) float32 zero-mean template
     T_norm: np.ndarray     # (N,) float32 |T|
     born: np.ndarray       # (N,) int64 update count at birth (features of the reference: older)
+    J: np.ndarray          # (N, 2, 2) float32 local map birth patch -> previous frame, px/px
 
     @property
     def n(self) -> int:
@@ -413,7 +417,8 @@ class _Features:
         return _Features(np.zeros(0, np.int64), np.zeros((0, 1, 2), np.float32),
                          np.zeros((0, 2)), np.zeros((0, 3, 2)), np.zeros((0, 2, p2), np.float32),
                          np.zeros((0, 2), np.float32), np.zeros((0, p2), np.float32),
-                         np.zeros(0, np.float32), np.zeros(0, np.int64))
+                         np.zeros(0, np.float32), np.zeros(0, np.int64),
+                         np.zeros((0, 2, 2), np.float32))
 
     def concat(self, other: "_Features") -> "_Features":
         return _Features(*(np.concatenate([getattr(self, f.name), getattr(other, f.name)])
@@ -634,7 +639,8 @@ class FeatureTracker:
         self._next_id += n
         born = self._frame_no - (self.cfg.probation_frames if reference else 0)
         new = _Features(ids, pts.reshape(-1, 1, 2).astype(np.float32), xy[:, 0].copy(), anchor,
-                        G[ok], b0[ok], T[ok], T_norm[ok], np.full(n, born, np.int64))
+                        G[ok], b0[ok], T[ok], T_norm[ok], np.full(n, born, np.int64),
+                        np.tile(np.eye(2, dtype=np.float32), (n, 1, 1)))
         self._feat = self._feat.concat(new)
         return n
 
@@ -719,7 +725,7 @@ class FeatureTracker:
         pb, st_b, _ = cv2.calcOpticalFlowPyrLK(proc, self._prev, p1, p0.copy(), **self._lk_bw)
         q = p1.reshape(-1, 2)
         fb = np.abs(pb - p0).reshape(-1, 2).max(1)
-        good = (st.ravel() == 1) & (st_b.ravel() == 1) & (fb < cfg.fb_threshold_px) & self._inside(q)
+        good = (st.ravel() == 1) & (st_b.ravel() == 1) & (fb < cfg.fb_threshold_px)
         t1 = time.perf_counter()
         times.flow_ms = (t1 - t0) * 1e3
         # (keep() returns the same object when nothing is dropped: no copies in the usual case)
@@ -740,7 +746,9 @@ class FeatureTracker:
             H, inl = self._fit(f, xy, self._usac_fine, cfg.refine_threshold_px)
             times.model_ms = (time.perf_counter() - t2) * 1e3
         else:
-            c = q
+            inside = self._inside(q)
+            f = f.keep(inside)
+            c = q = q[inside]
             xy = self.camera.undistort_points(q)
             H, inl = self._fit(f, xy, self._usac, cfg.ransac_threshold_px)
             times.model_ms = (time.perf_counter() - t1) * 1e3
@@ -763,24 +771,30 @@ class FeatureTracker:
         return H, n_inl, n_new
 
     def _refine(self, proc: np.ndarray, f: _Features, q: np.ndarray, H: np.ndarray,
-                A: np.ndarray | None = None):
+                A: np.ndarray):
         """Inverse-compositional translation refinement of all features of ``f`` from q.
 
-        The local map birth patch -> current image of feature i is ``A J_i``, J_i the
-        derivative of birth px -> (undistort, birth -> reference, H) -> distort, A (2x2) an
-        extra image-plane map (the rotation/scale since H's frame). Returns (refined centres
-        (n, 2) processing pixels, NCC with the birth patch (n,)).
+        The local map birth patch -> current image of feature i is ``A J_i``: J_i (kept in
+        ``f.J``) maps birth-patch pixels to the previous frame, A (2x2) is the frame-to-frame
+        image rotation and scale. Every ``_J_REFRESH_FRAMES`` frames J_i is recomputed from the
+        homography H of the previous frame (undistort, birth -> reference, H, distort: finite
+        differences of three points per feature), in between it is carried along by A.
+        Updates ``f.J``; returns (refined centres (n, 2) processing pixels, NCC with the birth
+        patch (n,)).
         """
         n = f.n
         if n == 0:
             return np.zeros((0, 2), np.float32), np.zeros(0, np.float32)
-        a = homography_transform(H, f.anchor.reshape(-1, 2))
-        pa = self.camera.project(a).reshape(n, 3, 2)
-        J = np.empty((n, 2, 2), np.float32)
-        J[:, :, 0] = pa[:, 1] - pa[:, 0]          # d px_cur / d px_birth, x column
-        J[:, :, 1] = pa[:, 2] - pa[:, 0]
-        if A is not None:
-            J = np.matmul(A.astype(np.float32), J)
+        if self._frame_no % _J_REFRESH_FRAMES == 0:
+            a = homography_transform(H, f.anchor.reshape(-1, 2))
+            pa = self.camera.project(a).reshape(n, 3, 2)
+            J = np.empty((n, 2, 2), np.float32)
+            J[:, :, 0] = pa[:, 1] - pa[:, 0]          # d px_prev / d px_birth, x column
+            J[:, :, 1] = pa[:, 2] - pa[:, 0]
+        else:
+            J = f.J
+        J = np.matmul(A.astype(np.float32), J)
+        f.J = J
         c = q.astype(np.float32)
         for _ in range(self.cfg.refine_iterations):
             S = self._sample(proc, c, J)
