@@ -523,7 +523,12 @@ class FeatureTracker:
         return self._last
 
     def update(self, frame: Frame | np.ndarray) -> TrackResult:
-        """Track one capture frame; returns its features (see :class:`TrackResult`)."""
+        """Track one capture frame; returns its features (see :class:`TrackResult`).
+
+        The tracker keeps the (processed) frame until the next call: when the processing
+        size equals the capture size that is the caller's array, which must not be
+        overwritten in place meanwhile (the sources here hand out a new array per frame).
+        """
         t0 = time.perf_counter()
         image, index, t_cap = self._unpack(frame)
         self._frame_no += 1
@@ -566,7 +571,10 @@ class FeatureTracker:
         return self._replace_last(res)
 
     def relock(self) -> TrackResult:
-        """Replace the reference by the current view (explicit, counted in ``relocks``)."""
+        """Replace the reference by the current view (explicit, counted in ``relocks``).
+
+        Works locked or not; raises LockError like :meth:`lock` and then changes nothing.
+        """
         res = self._rebase()
         self._relocks += 1
         self._locked = True
@@ -766,9 +774,11 @@ class FeatureTracker:
         n_new = 0
         if n_inl >= cfg.min_features and f.n < cfg.redetect_below:
             t5 = time.perf_counter()
+            if not self._locked:
+                self._rebase_to_current()     # keep the floating reference near the view
             n_new = self._replenish(proc)
             times.replenish_ms = (time.perf_counter() - t5) * 1e3
-        return H, n_inl, n_new
+        return self._H_ref2cur, n_inl, n_new
 
     def _refine(self, proc: np.ndarray, f: _Features, q: np.ndarray, H: np.ndarray,
                 A: np.ndarray):
@@ -858,15 +868,20 @@ class FeatureTracker:
                 raise LockError(f"{f.n} features in the detection region, need "
                                 f"detector.min_acquire = {self.det_cfg.min_acquire}")
         else:
-            # new reference = current view: anchors mapped through ref -> cur, centred on the
-            # measured positions
-            a = homography_transform(self._H_ref2cur, f.anchor.reshape(-1, 2)).reshape(-1, 3, 2)
-            f.anchor = a - a[:, :1] + f.xy[:, None, :]
+            self._rebase_to_current()
             f.born[:] = self._frame_no - self.cfg.probation_frames   # all define the reference
         self._H_ref2cur = np.eye(3)
         last = self._last
         return self._result(last.index, last.t_capture_s, np.eye(3), f.n, 0, False,
                             StageTimes())
+
+    def _rebase_to_current(self) -> None:
+        """Reference := the current view: anchors mapped through ref -> cur and centred on the
+        measured positions, so every desired position becomes the current one."""
+        f = self._feat
+        a = homography_transform(self._H_ref2cur, f.anchor.reshape(-1, 2)).reshape(-1, 3, 2)
+        f.anchor = a - a[:, :1] + f.xy[:, None, :]
+        self._H_ref2cur = np.eye(3)
 
     def _replace_last(self, res: TrackResult) -> TrackResult:
         res = dataclasses.replace(res, locked=True, locks=self._locks, relocks=self._relocks)

@@ -266,6 +266,26 @@ def test_lock_relock_unlock_and_loss(view):
     assert not trk.update(frames[5]).locked
 
 
+def test_floating_reference_follows_the_view_until_locked(view):
+    trk = tracker()
+    poses = [rot(0.5 * i, 0.3 * i, 1.0 * i) for i in range(12)]
+    for i, R in enumerate(poses):
+        img = view.render(R)
+        if i >= 6:
+            img[:, :320] = 30                                # force a replenishment
+        res = trk.update(img)
+        assert not res.locked and trk.locks == 0
+        if res.n_new:
+            # unlocked, the reference is re-based on the current view when replenishing
+            np.testing.assert_allclose(res.xy_desired_norm, res.xy_norm, atol=1e-9)
+            np.testing.assert_allclose(res.H_cur_to_ref, np.eye(3), atol=1e-12)
+            break
+    else:
+        pytest.fail("no replenishment happened")
+    locked = trk.lock()
+    assert locked.locked and np.array_equal(locked.xy_desired_norm, locked.xy_norm)
+
+
 def test_lock_refused_without_texture(view):
     trk = tracker()
     trk.update(np.full((480, 640), 90, np.uint8))
