@@ -117,8 +117,11 @@ class TrackResult:
     H_cur_to_ref: (3, 3) float64 homography of normalized coordinates, current -> reference:
         [x_ref, y_ref, 1] ~ H [x, y, 1] (for a purely rotating camera H = R_ref<-cur up to
         scale); None when it could not be estimated.
-    n_inliers: features consistent with the homography (all N are, after the outlier drop).
-    n_new: features added by replenishment in this frame (they are the last rows).
+    n_inliers: features tracked into this frame and consistent with its homography (the
+        first N - n_new rows; 0 when no homography could be fitted, the rows then being
+        unverified LK tracks).
+    n_new: features added by replenishment in this frame (the last n_new rows; checked
+        against the model from the next frame on).
     locked: a reference is held; lost: fewer than ``tracker.min_features`` inliers (the
         controller goes to RECOVER; the reference is kept).
     index, t_capture_s: the frame's counter and capture time (from :class:`Frame`).
