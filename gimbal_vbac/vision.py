@@ -681,8 +681,10 @@ class FeatureTracker:
         """Birth templates for the inverse-compositional refinement."""
         c = pts.astype(np.float32)
         T = self._sample(proc, c, None)
-        gx = 0.5 * (self._sample(proc, c + (1.0, 0.0), None) - self._sample(proc, c - (1.0, 0.0), None))
-        gy = 0.5 * (self._sample(proc, c + (0.0, 1.0), None) - self._sample(proc, c - (0.0, 1.0), None))
+        dx = np.array([1.0, 0.0], np.float32)
+        dy = np.array([0.0, 1.0], np.float32)
+        gx = 0.5 * (self._sample(proc, c + dx, None) - self._sample(proc, c - dx, None))
+        gy = 0.5 * (self._sample(proc, c + dy, None) - self._sample(proc, c - dy, None))
         T -= T.mean(1, keepdims=True)
         gx -= gx.mean(1, keepdims=True)
         gy -= gy.mean(1, keepdims=True)

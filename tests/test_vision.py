@@ -220,7 +220,8 @@ def test_occlusion_replenish_and_no_drift(view):
     new = np.array([f not in ref_desired for f in final.ids.tolist()])
     assert new.sum() >= 20
     de = gt.desired_errors(trk, n - 1, final)
-    assert np.median(de[new]) < 0.2 and de[new].max() < 0.5, (np.median(de[new]), de[new].max())
+    # (the issue asks 0.5 px, the brief 0.2 px)
+    assert np.median(de[new]) < 0.1 and de[new].max() < 0.2, (np.median(de[new]), de[new].max())
     assert np.median(err) < 0.1 and err.max() < 0.5
     # the reference is unchanged: surviving original features keep their exact s*
     for fid, d in zip(final.ids.tolist(), final.xy_desired_norm):

@@ -180,7 +180,8 @@ def main(argv: list[str] | None = None) -> int:
             bp = np.array([birth[res.ids[j]][1] for j in sel], np.float64)
             xy = capture.undistort_points(bp)
             Hn = R.T @ Rs[bi]
-            truth = capture.project(cv2.perspectiveTransform(xy.reshape(-1, 1, 2), Hn).reshape(-1, 2))
+            moved = cv2.perspectiveTransform(xy.reshape(-1, 1, 2), Hn).reshape(-1, 2)
+            truth = capture.project(moved)
             errs.extend(np.linalg.norm(res.px[sel] - truth, axis=1).tolist())
 
     o_med, o_p95 = stats(ours_ms)
