@@ -72,6 +72,10 @@ def build_parser() -> argparse.ArgumentParser:
     from .simtarget import add_cli as add_simtarget_cli
 
     add_simtarget_cli(sub)
+
+    from .runner import add_cli as add_runner_cli
+
+    add_runner_cli(sub)
     return parser
 
 

@@ -206,8 +206,9 @@ class GainConfig:
 class FeedForwardConfig:
     """Disturbance feed-forward: compensate the image motion not caused by our joints."""
 
-    filter_hz: float = opt(3.0, "Cut-off of the first-order low-pass on the disturbance "
-                                "estimate.", unit="Hz", gt=0, le=1000)
+    filter_hz: float = opt(5.0, "Bandwidth of the disturbance estimator: a least-squares "
+                                "quadratic over the last 1/(2 filter_hz) s of q* samples.",
+                           unit="Hz", gt=0, le=1000)
     latency_compensation: bool = opt(True, "Predict the error at the time the command takes "
                                            "effect, from the measured pipeline latency.")
     camera_latency_s: float = opt(0.022, "Exposure to capture-timestamp delay of the camera "
@@ -216,6 +217,9 @@ class FeedForwardConfig:
     actuation_delay_s: float = opt(0.010, "Serial write to the firmware using the setpoint "
                                           "(half the 20 ms servo period on average).", unit="s",
                                    ge=0, le=1)
+    transport_delay_s: float = opt(0.0005, "Serial write to firmware receipt (USB CDC), used "
+                                           "once the firmware clock is synchronised.", unit="s",
+                                   ge=0, le=0.1)
     servo_lag_s: float = opt(0.02, "First-order lag of the servos, led by the feed-forward.",
                              unit="s", ge=0, le=1)
     correction_gain: float = opt(60.0, "Rate at which the gap between the setpoint and the "
@@ -237,6 +241,8 @@ class PidConfig:
 class ControlConfig:
     """Image-based visual servoing in joint space: q_dot = -lambda (L cVe eJe)^+ e."""
 
+    auto_lock: bool = opt(True, "Lock on the view by itself at start and after homing "
+                                "(ACQUIRE); false waits for a Hold command in IDLE.")
     law: str = opt("proportional", "Control law: the thesis's proportional IBVS, ours with "
                                    "disturbance feed-forward, or a pan/tilt PID baseline.",
                    choices=("proportional", "feedforward", "pid"))
@@ -247,6 +253,143 @@ class ControlConfig:
     damping: float = opt(0.01, "Damping of the singularity-robust pseudo-inverse.", ge=0, le=10)
     feedforward: FeedForwardConfig = opt(FeedForwardConfig, "Disturbance feed-forward.")
     pid: PidConfig = opt(PidConfig, "Pan/tilt PID baseline.")
+    mode: str = opt("hold", "Control mode: hold the locked view (the law above), keep a target "
+                            "centred, slew to a saved view, or direct DCT visual servoing "
+                            "(modes.*, docs/modes.md).", choices=("hold", "centre", "slew", "dct"))
+
+
+@dataclass(frozen=True)
+class CentreConfig:
+    """Target centring: PI law on the target centroid, on pan and tilt (docs/modes.md)."""
+
+    gain: float = opt(6.0, "Proportional gain lambda on the centroid error (eq. 13 of the "
+                           "pan/tilt paper).", unit="1/s", gt=0, le=1000)
+    integral_gain: float = opt(9.0, "Gain mu on the time integral of the centroid error; it "
+                                    "removes the lag w/lambda behind a base turning at rate w. "
+                                    "0 = proportional only.", unit="1/s^2", ge=0, le=10000)
+    integral_limit: float = opt(1.0, "Largest magnitude of the integral term mu * int(e) dt, an "
+                                     "image-plane rate (anti-windup; 1.0 is about 57 deg/s).",
+                                unit="1/s", gt=0, le=100)
+    point_px: Optional[tuple[float, float]] = opt(None, "Image point the target is held at, in "
+                                                        "capture pixels; null = the principal "
+                                                        "point (optical axis).", unit="px",
+                                                  ge=-10000, le=10000, length=2)
+    roll: str = opt("level", "Roll joint: 'level' drives q3 to its home angle (camera x axis "
+                             "parallel to the base: horizon level for a level base); 'free' "
+                             "leaves q3 where it is.", choices=("level", "free"))
+    roll_gain: float = opt(3.0, "Rate at which q3 is driven to home with roll 'level'.",
+                           unit="1/s", gt=0, le=1000)
+    max_rate_deg_s: float = opt(180.0, "Joint rate limit of the centring law (the servo limit "
+                                       "applies too).", unit="deg/s", gt=0, le=5000)
+    min_points: int = opt(3, "Target features needed to see the target; fewer: lost.",
+                          ge=1, le=1000)
+    max_points: int = opt(40, "Most features followed as the target (new ones inside the "
+                              "target region are adopted up to this).", ge=1, le=5000)
+    reacquire_ncc: float = opt(0.7, "Template match score (normalized cross-correlation) at "
+                                    "which a lost target is found again.", gt=0, le=1)
+    lost_hold_s: float = opt(0.5, "Time the gimbal holds still after losing the target before "
+                                  "it searches.", unit="s", ge=0, le=3600)
+    search: str = opt("hold", "Search when the target is lost: keep holding, return to the "
+                              "direction it was last seen in, or sweep pan around that direction.",
+                      choices=("hold", "last_known", "sweep"))
+    search_rate_deg_s: float = opt(20.0, "Joint rate of the search moves.", unit="deg/s", gt=0,
+                                   le=1000)
+    sweep_amplitude_deg: float = opt(30.0, "Half-width of the pan sweep around the last known "
+                                           "direction.", unit="deg", gt=0, le=180)
+
+
+@dataclass(frozen=True)
+class SlewConfig:
+    """Slew to a saved view: joint pointing, then a planned geodesic tracked in the image."""
+
+    max_rate_deg_s: float = opt(60.0, "Peak angular rate of a planned slew (camera rotation; "
+                                      "joint rate for the pointing move).", unit="deg/s", gt=0,
+                                le=2000)
+    max_accel_deg_s2: float = opt(120.0, "Peak angular acceleration of a planned slew.",
+                                  unit="deg/s^2", gt=0, le=100000)
+    min_duration_s: float = opt(0.3, "Shortest planned slew.", unit="s", gt=0, le=60)
+    gain: float = opt(5.0, "Feedback gain lambda on the error to the planned features s*(t).",
+                      unit="1/s", gt=0, le=1000)
+    lead_s: float = opt(0.045, "Feed-forward lead: camera latency + actuation delay + servo lag "
+                               "(the planned motion is commanded this much ahead of the frame's "
+                               "exposure time).", unit="s", ge=0, le=1)
+    point_first: bool = opt(True, "Point by joint angles toward the saved view before matching; "
+                                  "false points by joints only when the saved image is not found "
+                                  "in the current one.")
+    point_min_deg: float = opt(0.5, "Joint moves smaller than this are skipped.", unit="deg",
+                               ge=0, le=180)
+    settle_s: float = opt(0.08, "Wait after a planned move before the view is matched again "
+                                "(latency and servo lag).", unit="s", ge=0, le=10)
+    refine_at: float = opt(0.8, "Fraction of the planned rotation at which the saved view is "
+                                "matched again and the rest of the path re-planned (the first "
+                                "match ignores the parallax of the wrist offset); 0 = never.",
+                           ge=0, lt=1)
+    done_tolerance_deg: float = opt(0.05, "Slew done when the matched rotation to the saved view "
+                                          "is below this after the planned time.", unit="deg",
+                                    gt=0, le=10)
+    max_corrections: int = opt(2, "Short corrective slews after the planned one before giving up.",
+                               ge=0, le=100)
+    match_attempts: int = opt(15, "Frames in a row the saved view may fail to match before the "
+                                  "slew fails.", ge=1, le=10000)
+    min_features: int = opt(4, "Tracked features needed for image feedback; fewer: the plan is "
+                               "followed open loop (feed-forward only).", ge=3, le=5000)
+
+
+@dataclass(frozen=True)
+class ViewsConfig:
+    """Saved views: joint angles, a downsampled reference image and its features."""
+
+    directory: str = opt("/var/lib/gimbal-vbac/views", "Directory of the saved view files "
+                                                        "(NAME.npz).", path=True)
+    image_width: int = opt(320, "Width of the stored reference image (the capture frame is "
+                                "downsampled to it).", unit="px", ge=32, le=8192)
+    image_height: int = opt(240, "Height of the stored reference image.", unit="px", ge=24,
+                            le=8192)
+    orb_features: int = opt(1000, "ORB keypoints detected per image for matching.", ge=50,
+                            le=20000)
+    corners: int = opt(200, "Shi-Tomasi corners stored per view; tracked by LK from the saved "
+                            "image to refine a match.", ge=0, le=5000)
+    match_ratio: float = opt(0.8, "Lowe ratio test of the ORB matches (best / second best "
+                                  "Hamming distance).", gt=0, le=1)
+    min_inliers: int = opt(20, "Homography inliers needed to accept a match.", ge=8, le=10000)
+    ransac_threshold_px: float = opt(2.0, "RANSAC reprojection threshold, in stored-image pixels.",
+                                     unit="px", gt=0, le=100)
+    max_zoom_error: float = opt(0.05, "Largest |scale - 1| of the rotation+zoom fit of a match "
+                                      "(a rotating camera does not zoom).", gt=0, le=1)
+
+
+@dataclass(frozen=True)
+class DctConfig:
+    """Direct visual servoing on low-frequency DCT coefficients of a small image."""
+
+    width: int = opt(64, "Width of the low-resolution image (cv2.resize INTER_AREA).",
+                     unit="px", ge=8, le=1024)
+    height: int = opt(48, "Height of the low-resolution image.", unit="px", ge=8, le=1024)
+    coefficients: int = opt(50, "K: DCT-II coefficients used as features, in zig-zag order.",
+                            ge=6, le=4096)
+    interaction: str = opt("desired", "Image the photometric interaction matrix is computed "
+                                      "from (desired: once, at the reference).",
+                           choices=("current", "desired", "mean"))
+    gain: float = opt(5.0, "Gain lambda of the Levenberg-Marquardt-like law (eq. 20).",
+                      unit="1/s", gt=0, le=1000)
+    mu: float = opt(0.01, "Initial Levenberg-Marquardt weight mu of diag(H).", ge=0, le=1000)
+    mu_decay: float = opt(0.99, "Factor applied to mu at every iteration.", gt=0, le=1)
+    depth_m: Optional[float] = opt(None, "Depth of the scene for the translational columns; "
+                                         "null = control.depth_m.", unit="m", gt=0, le=1e6)
+    max_rate_deg_s: float = opt(90.0, "Joint rate limit of the DCT law.", unit="deg/s", gt=0,
+                                le=5000)
+    converged_deg: float = opt(0.05, "Converged when the Gauss-Newton estimate of the remaining "
+                                     "rotation is below this.", unit="deg", gt=0, le=10)
+
+
+@dataclass(frozen=True)
+class ModesConfig:
+    """Options of the control modes (control.mode); docs/modes.md."""
+
+    centre: CentreConfig = opt(CentreConfig, "Target centring.")
+    slew: SlewConfig = opt(SlewConfig, "Planned slews to saved views.")
+    views: ViewsConfig = opt(ViewsConfig, "Saved views.")
+    dct: DctConfig = opt(DctConfig, "Direct DCT visual servoing.")
 
 
 @dataclass(frozen=True)
@@ -370,6 +513,9 @@ class SimConfig:
     servo_quantum_us: float = opt(0.5, "Pulse quantisation of the simulated servos.", unit="us",
                                   ge=0, le=100)
     realtime: bool = opt(False, "Pace the simulation with the wall clock (for demos and the UI).")
+    processing_ms: float = opt(1.5, "Processing time of a frame on the virtual clock (capture "
+                                    "to serial write; the wall-clock time is not used, so runs "
+                                    "are reproducible).", unit="ms", ge=0, le=100)
 
 
 @dataclass(frozen=True)
@@ -382,6 +528,7 @@ class Config:
     detector: DetectorConfig = opt(DetectorConfig, "Corner detector.")
     tracker: TrackerConfig = opt(TrackerConfig, "Feature tracker.")
     control: ControlConfig = opt(ControlConfig, "Control law.")
+    modes: ModesConfig = opt(ModesConfig, "Control modes.")
     kinematics: KinematicsConfig = opt(KinematicsConfig, "Wrist kinematics.")
     servos: tuple[ServoConfig, ServoConfig, ServoConfig] = opt(
         _default_servos(), "The three servos (yaw q1, pitch q2, roll q3), in joint order.", length=3)

@@ -54,11 +54,14 @@ class ControlOutput:
 class ServoModel:
     """Host-side estimate of the true joint angles from the setpoints sent (no feedback exists).
 
-    A setpoint (q, rate) written at t_w acts from t_w + ``delay_s`` (transport plus half a
-    20 ms servo period); the firmware extrapolates it as q + rate * min(t - t_act, cap)
-    (PROTOCOL.md, SET_TARGETS), and the joint follows that target with a first-order lag
-    ``lag_s``. The propagation is exact for these piecewise-linear targets. A short history
-    lets the control law ask where the joints were when a frame was exposed.
+    Without the firmware's period grid, a setpoint (q, rate) written at t_w acts from
+    t_w + ``delay_s`` (transport plus half a 20 ms servo period, the average) and the firmware
+    extrapolates it as q + rate * min(t - t_act, cap) (PROTOCOL.md, SET_TARGETS). With the
+    grid (:meth:`set_period_grid`, from the clock sync), the model is the firmware's own:
+    at each period end the target is the latest received setpoint extrapolated to that
+    instant, held for the period. Either way the joint follows the target with a first-order
+    lag ``lag_s``, propagated exactly. A short history lets the control law ask where the
+    joints were when a frame was exposed.
     """
 
     def __init__(self, q0_rad: np.ndarray, t0_s: float, delay_s: float, lag_s: float,
@@ -67,7 +70,17 @@ class ServoModel:
         self.lag_s = float(lag_s)
         self.cap_s = float(extrapolation_cap_s)
         self._history_s = history_s
+        self._grid: tuple[float, float] | None = None   # (host time of a period end, period)
+        self.transport_s = 0.0
         self.reset(q0_rad, t0_s)
+
+    def set_period_grid(self, t_period_end_s: float, period_s: float, transport_s: float) -> None:
+        """Model the firmware's sample-and-hold: period ends at t_period_end_s + k period_s."""
+        self._grid = (float(t_period_end_s), float(period_s))
+        self.transport_s = float(transport_s)
+
+    def clear_period_grid(self) -> None:
+        self._grid = None
 
     def reset(self, q_rad: np.ndarray, t_s: float) -> None:
         q = np.array(q_rad, dtype=float)
@@ -78,11 +91,46 @@ class ServoModel:
         self._samples: deque[tuple[float, np.ndarray]] = deque([(self._t, q.copy())])
 
     def command(self, t_write_s: float, q_target_rad: np.ndarray, rate_rad_s: np.ndarray | None = None) -> None:
-        """A setpoint (and optional extrapolation rate) was written to the link at ``t_write_s``."""
+        """A setpoint (and optional extrapolation rate) was written to the link at ``t_write_s``.
+
+        Stored with its activation time: with the period grid, when the firmware receives it
+        (it extrapolates from then); without, the average time it reaches the servo."""
         rate = np.zeros(3) if rate_rad_s is None else np.array(rate_rad_s, dtype=float)
-        self._cmds.append((t_write_s + self.delay_s, np.array(q_target_rad, dtype=float), rate))
+        t_act = t_write_s + (self.transport_s if self._grid is not None else self.delay_s)
+        self._cmds.append((t_act, np.array(q_target_rad, dtype=float), rate))
+
+    def _held_target(self, t_p: float) -> np.ndarray:
+        """Target the firmware computes at period end t_p: the latest setpoint received by
+        then, extrapolated to t_p (capped)."""
+        active = self._cmds[0]
+        for c in self._cmds:
+            if c[0] <= t_p + 1e-9:
+                active = c
+            else:
+                break
+        t_act, q_c, rate = active
+        return q_c + rate * min(max(t_p - t_act, 0.0), self.cap_s)
 
     def _propagate(self, q: np.ndarray, t: float, t_end: float) -> np.ndarray:
+        if self._grid is not None:
+            return self._propagate_held(q, t, t_end)
+        return self._propagate_continuous(q, t, t_end)
+
+    def _propagate_held(self, q: np.ndarray, t: float, t_end: float) -> np.ndarray:
+        t0, period = self._grid
+        tau = self.lag_s
+        k = math.floor((t - t0) / period + 1e-9)          # period end at or before t
+        while t < t_end:
+            t_p = t0 + k * period
+            seg_end = min(t_end, t_p + period)
+            held = self._held_target(t_p)
+            h = seg_end - t
+            q = held + (q - held) * math.exp(-h / tau) if tau > 0 else held.copy()
+            t = seg_end
+            k += 1
+        return q
+
+    def _propagate_continuous(self, q: np.ndarray, t: float, t_end: float) -> np.ndarray:
         cmds = self._cmds
         i = 0
         while i + 1 < len(cmds) and cmds[i + 1][0] <= t:
@@ -281,6 +329,8 @@ class ControlCore:
         coef, *_ = np.linalg.lstsq(A, Q, rcond=None)
         self._qstar_filt = coef[0]
         self._ff_rate = coef[1].copy()
+        # (A cubic was tried: its extrapolation over the ~55 ms horizon amplifies the servo
+        # ripple in q* enough to destabilise the loop; the quadratic is the measured best.)
         self._ff_accel = 2.0 * coef[2] if order == 2 else np.zeros(3)
 
     def _pid_step(self, s, s_star, e, dt_s) -> ControlOutput:

@@ -299,7 +299,7 @@ class LinkStats:
     rtt_max_s: Optional[float] = None
     rtt_mean_s: Optional[float] = None   # exponential mean, weight 1/8 (as TCP's SRTT)
     last_status: Optional[P.Status] = None
-    last_status_t_mono: Optional[float] = None
+    last_status_t_mono: Optional[float] = None   # when it arrived, on the link clock (s)
     calibration_mismatches: tuple[str, ...] = ()
 
     def copy(self) -> "LinkStats":
@@ -708,7 +708,7 @@ class SerialLink:
     def _on_message(self, conn: _Connection, seq: int, msg: P.Message) -> None:
         st = self._stats
         if isinstance(msg, P.Status):
-            st.last_status, st.last_status_t_mono = msg, time.monotonic()
+            st.last_status, st.last_status_t_mono = msg, self.clock.now()
         if isinstance(msg, P.Nak):
             st.naks[msg.code] = st.naks.get(msg.code, 0) + 1
             st.last_nak = (msg.rejected_type, msg.code)

@@ -24,7 +24,7 @@ CAM_LAT = 0.022
 PROC = 0.002
 
 
-def run_loop(law, base_rate_rad_s, t_end=4.0, lam=6.0, seed=0, sine_hz=None):
+def run_loop(law, base_rate_rad_s, t_end=4.0, lam=6.0, seed=0, sine_hz=None, grid=True):
     cfg = load_config(SIM_CONFIG)
     cfg = replace_in(cfg, "control.law", law)
     cfg = replace_in(cfg, "control.gain", type(cfg.control.gain)(lam, lam, 0.0))
@@ -52,6 +52,8 @@ def run_loop(law, base_rate_rad_s, t_end=4.0, lam=6.0, seed=0, sine_hz=None):
     pending = []              # (t_write, q, rate) not yet received
     active = (0.0, q_home.copy(), np.zeros(3))
     core.reset(q_home, 0.0)
+    if grid:   # what the firmware clock sync gives the core: where the 20 ms periods end
+        core.servo.set_period_grid(phase, 0.02, transport_s=0.0)
     dt_sim = 0.0005
     t = 0.0
     next_frame = 1.0 / FPS
@@ -107,9 +109,9 @@ def test_feedforward_removes_constant_rate_lag():
     t, e_p = run_loop("proportional", w)
     t2, e_f = run_loop("feedforward", w)
     ss_f = steady(t2, e_f)
-    # What is left is the ripple of 50 Hz servo pulses through a 20 ms lag (~0.07 deg p-p at
-    # 20 deg/s), against omega/lambda = 3.3 deg for the proportional law.
-    assert ss_f.max() < 0.1, ss_f.max()
+    # What is left is the ripple of 50 Hz servo pulses through a 20 ms lag, against
+    # omega/lambda = 3.3 deg for the proportional law.
+    assert ss_f.max() < 0.06, ss_f.max()
     assert ss_f.mean() < 0.02 * steady(t, e_p).mean()
 
 
@@ -117,9 +119,17 @@ def test_feedforward_tracks_sine_within_a_degree():
     w = math.radians(60.0)  # 0.5 Hz, 60 deg/s peak (the issue's sine profile)
     t, e_f = run_loop("feedforward", w, t_end=6.0, sine_hz=0.5)
     t, e_p = run_loop("proportional", w, t_end=6.0, sine_hz=0.5)
-    # the servo ripple at 60 deg/s is ~0.44 deg p-p; the proportional law lags ~10 deg
-    assert steady(t, e_f).max() < 0.8
+    # the proportional law lags ~10 deg; ours leaves the servo ripple and prediction error
+    assert steady(t, e_f).max() < 0.3
     assert steady(t, e_p).max() > 10 * steady(t, e_f).max()
+
+
+def test_feedforward_without_clock_sync_still_beats_proportional():
+    """Before the first STATUS the servo model assumes an average half-period delay."""
+    w = math.radians(60.0)
+    t, e_f = run_loop("feedforward", w, t_end=6.0, sine_hz=0.5, grid=False)
+    t, e_p = run_loop("proportional", w, t_end=6.0, sine_hz=0.5, grid=False)
+    assert steady(t, e_p).max() > 5 * steady(t, e_f).max()
 
 
 def test_pid_centres_pan_tilt():

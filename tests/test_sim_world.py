@@ -181,7 +181,7 @@ def test_render_covers_every_direction(world):
 
 def test_noise_blur_determinism():
     cfg = sim_cfg(noise_sigma=2.0)
-    w = SimWorld(cfg, profile="sine")
+    w = SimWorld(cfg, profile=Sine())      # the raw sine: at full speed from t = 0
     clean = w.render(0.3, HOME, index=7, noise=False).astype(float)
     a = w.render(0.3, HOME, index=7)
     b = w.render(0.3, HOME, index=7)
@@ -189,7 +189,7 @@ def test_noise_blur_determinism():
     assert np.array_equal(a, b) and not np.array_equal(a, c)
     d = a - clean
     assert abs(d.mean()) < 0.05 and abs(d.std() - 2.0) < 0.1
-    wb = SimWorld(replace_in(cfg, "sim.motion_blur", True), profile="sine")
+    wb = SimWorld(replace_in(cfg, "sim.motion_blur", True), profile=Sine())
     # t = 0: the sine base turns at 60 deg/s; the blurred frame has less fine detail.
     sharp = w.render(0.0, HOME, noise=False)
     blurred = wb.render(0.0, HOME, noise=False)
@@ -215,7 +215,7 @@ def test_render_time_is_reasonable(world):
 
 def test_virtual_camera_latency_and_newest_frame_only():
     cfg = sim_cfg(noise_sigma=0.0, latency_frames=1.0)
-    w = SimWorld(cfg, profile="sine")
+    w = SimWorld(cfg, profile=Sine())
     cam = w.make_virtual_camera()
     assert isinstance(cam.stats.captured, int) and cam.size == (640, 480)
     q = lambda t: HOME  # noqa: E731
@@ -556,3 +556,18 @@ def test_closed_form_virtual_loop_holds_with_perfect_compensation():
         q3 = math.atan2(R_be[2, 1], -R_be[2, 0])
         log.append(t, w.camera_rotation(t, [q1, q2, q3]))
     assert log.summary()["max_error_deg"] < 1e-9
+
+
+def test_lead_in_starts_at_rest_and_keeps_the_peak():
+    from gimbal_vbac.sim.motion import LeadIn, make_profile
+    for name in ("sine", "handheld"):
+        p = make_profile(name, seed=3)
+        assert isinstance(p, LeadIn)
+        t = np.arange(0.0, 0.5, 0.01)
+        assert np.abs(p.angles(t)[0]).max() == 0.0           # still while the controller locks
+        t = np.linspace(0.0, 60.0, 60001)
+        speed_deg_s = np.degrees(np.linalg.norm(p.angular_velocity(t), axis=-1))
+        assert speed_deg_s[:60].max() < 5.0                     # eases in from rest
+        assert speed_deg_s.max() <= 60.0 + 1e-6
+        if name == "sine":
+            assert speed_deg_s.max() > 59.0

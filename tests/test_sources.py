@@ -357,7 +357,9 @@ def test_make_source_v4l2_and_replay(tmp_path):
 
 
 def test_make_source_sim_extension_point(monkeypatch):
-    monkeypatch.setattr(sources, "_FACTORIES", dict(sources._FACTORIES))
+    # Without the registration gimbal_vbac.sim does on import (other tests may have run it).
+    monkeypatch.setattr(sources, "_FACTORIES",
+                        {k: v for k, v in sources._FACTORIES.items() if k != "sim"})
     monkeypatch.setitem(sources._PROVIDERS, "sim", "gimbal_vbac._no_such_sim_module")
     with pytest.raises(SourceError) as exc:
         make_source(_config(source="sim"))

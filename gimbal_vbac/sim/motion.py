@@ -110,6 +110,36 @@ class MotionProfile:
         return np.degrees(self.angles(t_s)[0])
 
 
+class LeadIn(MotionProfile):
+    """A profile that starts like a user does: hold still, then ease into the motion.
+
+    The inner profile runs on a warped clock u(t): u = 0 for ``hold_s`` (the controller locks
+    on a still view), then u' rises from 0 to 1 as a smoothstep over ``ramp_s``, then u' = 1.
+    The angles are the inner profile's at u(t) and the rates are scaled by u' <= 1, so the
+    motion starts from rest with continuous acceleration and never exceeds the inner peak.
+    """
+
+    def __init__(self, inner: MotionProfile, hold_s: float = 0.5, ramp_s: float = 1.0):
+        self.inner = inner
+        self.name = inner.name
+        self.hold_s = float(hold_s)
+        self.ramp_s = float(ramp_s)
+
+    def warp(self, t_s):
+        """(u, du/dt) of the warped clock."""
+        t = np.asarray(t_s, float)
+        x = np.clip((t - self.hold_s) / self.ramp_s, 0.0, 1.0)
+        after = np.maximum(t - self.hold_s - self.ramp_s, 0.0)
+        u = self.ramp_s * (x ** 3 - 0.5 * x ** 4) + after      # integral of 3x^2 - 2x^3
+        du = 3 * x ** 2 - 2 * x ** 3
+        return u, du
+
+    def angles(self, t_s):
+        u, du = self.warp(t_s)
+        ang, rate = self.inner.angles(u)
+        return ang, rate * np.asarray(du)[..., None]
+
+
 class Still(MotionProfile):
     name = "still"
 
@@ -320,9 +350,9 @@ def make_profile(spec: str, seed: int = 1) -> MotionProfile:
     if name == "steps":
         return Steps()
     if name == "sine":
-        return Sine()
+        return LeadIn(Sine())
     if name == "handheld":
-        return Handheld(seed)
+        return LeadIn(Handheld(seed))
     if name.lower().endswith(".csv") or os.path.sep in name or os.path.exists(name):
         return CsvProfile(name)
     raise ProfileError(f"motion: unknown profile {name!r}; expected one of "

@@ -1,0 +1,580 @@
+"""The one-process controller: frame source -> vision -> control law -> serial link, telemetry out.
+
+One asyncio task runs the loop; per frame it tracks the features (:mod:`vision`), runs the
+state machine, computes the setpoint (:mod:`control`) and streams it (:mod:`link`). The same
+:class:`Controller` runs on the board (V4L2 camera, USB serial, wall clock) and in the
+simulator (rendered camera, simulated firmware behind a real pty, virtual clock): only the
+source, the link's port and the clock differ.
+
+States (telemetry.State):
+
+    IDLE ──(auto_lock | hold)──> ACQUIRE ──(enough corners)──> HOLD <──> RECOVER
+      ^                                                          │   (too few inliers: hold
+      └───────────── release ────────────────────────────────────┘    the setpoint, replenish,
+    HOME: slew to the home pose, then ACQUIRE (auto_lock) or IDLE.     re-lock via the homography)
+    FAULT: camera or link lost: no setpoints (the firmware's failsafe takes over), the
+           tracker keeps its reference; back to RECOVER/HOLD when both are up again.
+
+Time: every frame carries its capture stamp (``Frame.t_capture_s``) on the controller clock;
+the law integrates with the time between processed frames and predicts with the measured
+capture-to-write latency.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import logging
+import math
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any, Callable, Optional
+
+import cv2
+import numpy as np
+
+from .camera_model import CameraModel
+from .clock import Clock
+from .clocksync import FirmwareClockSync
+from .config import Config, parse_config
+from .control import ControlCore, ControlOutput, rotation_error_deg
+from .frames import Frame, SourceError
+from .link import LinkError, SerialLink
+from .recorder import STAGES, Recorder
+from .servo_map import pulse_us_to_angle, servo_arrays
+from .telemetry import Command, CommandKind, CommandResult, LinkStatus, State, Telemetry
+from .vision import FeatureTracker, LockError, TrackResult
+
+log = logging.getLogger(__name__)
+
+STATE_NAMES = tuple(s.value for s in State)
+_STATE_INDEX = {s: i for i, s in enumerate(State)}
+
+# A source that delivers nothing for this many frame periods has failed (the V4L2 grabber
+# reopens the device by itself; we only stop streaming meanwhile).
+CAMERA_TIMEOUT_FRAMES = 10
+# Frame waits are sliced so the loop keeps feeding the systemd watchdog (WatchdogSec=2).
+READ_SLICE_S = 0.25
+# Homing speed of the host-side slew to the home pose (the firmware slews too).
+HOME_SPEED_RAD_S = math.radians(90.0)
+HOME_DONE_RAD = math.radians(0.2)
+# Preview for the UI: small and at most 10 Hz, so the loop never pays for the display.
+PREVIEW_SIZE = (80, 60)
+PREVIEW_PERIOD_S = 0.1
+LATENCY_WINDOW = 90          # frames (~2 s at 45 fps) for the p95 latency
+_EYE3 = np.eye(3)
+
+
+@dataclass
+class RunStats:
+    """Counters of one run (reported by `sim --report` and telemetry)."""
+
+    frames: int = 0
+    frames_dropped: int = 0
+    locks: int = 0
+    reacquisitions: int = 0      # RECOVER -> HOLD
+    faults: int = 0              # entries into FAULT
+    camera_faults: int = 0
+    link_faults: int = 0
+    t_first_frame: Optional[float] = None
+    t_last_frame: Optional[float] = None
+    latencies_ms: list[float] = field(default_factory=list)
+
+    def loop_hz(self) -> float:
+        if self.frames < 2 or self.t_first_frame is None or self.t_last_frame is None:
+            return 0.0
+        span = self.t_last_frame - self.t_first_frame
+        return (self.frames - 1) / span if span > 0 else 0.0
+
+
+class Controller:
+    """The controller; also a telemetry.ControllerHandle for the socket server and the UI.
+
+    source: a FrameSource (``read`` in a thread) or an async source with ``aread``.
+    link: a SerialLink (its own reconnects) or None (vision only, for replays).
+    clock: the time base of the source's capture stamps.
+    frame_hook(frame, result, record): called after each frame (the simulator's ground truth).
+    """
+
+    def __init__(self, cfg: Config, source: Any, link: Optional[SerialLink], clock: Clock, *,
+                 camera: CameraModel, recorder: Optional[Recorder] = None,
+                 notifier: Any = None, frame_hook: Optional[Callable] = None,
+                 config_path: Optional[str] = None):
+        self.cfg = cfg
+        self.source = source
+        self.link = link
+        self.clock = clock
+        self.config_path = config_path
+        self.tracker = FeatureTracker(camera, tuple(source.size), cfg.processing, cfg.detector,
+                                      cfg.tracker)
+        self.K_proc = self.tracker.camera.K
+        self.core = ControlCore(cfg)
+        self.recorder = recorder if recorder is not None else Recorder(state_names=STATE_NAMES)
+        self.notifier = notifier
+        self.frame_hook = frame_hook
+        self.stats = RunStats()
+        self.state = State.IDLE
+        self.message = ""
+        self._cal = servo_arrays(cfg.servos)
+        self._home = np.radians(cfg.kinematics.home_deg)
+        self._stop = asyncio.Event()
+        self._commands: deque[tuple[Command, asyncio.Future]] = deque()
+        self._executor = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="grab")
+        self._t_prev_capture: Optional[float] = None
+        self._t_last_frame_wall = None
+        self._last_frame_t: Optional[float] = None
+        self._camera_ok = True
+        self._link_was_up = False
+        self._link_ready = link is None     # cleared failsafe + enabled after (re)connect
+        self._link_task: Optional[asyncio.Task] = None
+        self._fault_reason = ""
+        self._resume_state = State.ACQUIRE
+        self._latency = deque(maxlen=LATENCY_WINDOW)
+        self._loop_dt = deque(maxlen=45)
+        self._last_preview_t = -math.inf
+        self._preview: Optional[np.ndarray] = None
+        self._clock_sync = FirmwareClockSync()
+        self._last_status_t: Optional[float] = None
+        self._last_out: Optional[ControlOutput] = None
+        self._last_result: Optional[TrackResult] = None
+        self._index_prev = -1
+        self._snap = Telemetry(state=self.state, gains=self.core.gains, law=self.core.law,
+                               joint_lower_deg=cfg.kinematics.joint_lower_deg,
+                               joint_upper_deg=cfg.kinematics.joint_upper_deg,
+                               q_deg=tuple(cfg.kinematics.home_deg),
+                               image_size=self.tracker.down.processing_size)
+
+    # ------------------------------------------------------------------ handle API
+
+    def snapshot(self) -> Telemetry:
+        return self._snap
+
+    async def command(self, cmd: Command) -> CommandResult:
+        """Queue an operator command; it is applied between two frames by the loop."""
+        fut = asyncio.get_running_loop().create_future()
+        self._commands.append((cmd, fut))
+        if self._stop.is_set():
+            return CommandResult(False, "controller is stopping")
+        try:
+            return await asyncio.wait_for(asyncio.shield(fut), 5.0)
+        except asyncio.TimeoutError:
+            return CommandResult(False, "controller did not apply the command within 5 s")
+
+    def request_stop(self) -> None:
+        """SIGINT/SIGTERM: finish the current frame, hold the servos, close the link."""
+        self._stop.set()
+
+    @property
+    def stopping(self) -> bool:
+        return self._stop.is_set()
+
+    # ------------------------------------------------------------------ main loop
+
+    async def run(self, duration_s: Optional[float] = None) -> RunStats:
+        """Run until request_stop(), a STOP command, the source ends, or ``duration_s`` passes
+        on the controller clock. Servos hold and the link is closed on the way out."""
+        self.source.start()
+        t_start = self.clock.now()
+        try:
+            if self.link is not None:
+                self._link_task = asyncio.get_running_loop().create_task(self._keep_link(),
+                                                                         name="link-setup")
+            self._set_state(State.ACQUIRE if self.cfg.control.auto_lock else State.IDLE, "started")
+            if self.notifier is not None and self.link is None:
+                self.notifier.ready("vision only")
+            while not self._stop.is_set():
+                if duration_s is not None and self.clock.now() - t_start >= duration_s:
+                    break
+                if self.link is not None and self.link.fatal_error is not None:
+                    raise self.link.fatal_error
+                frame = await self._next_frame()
+                self._apply_commands()
+                if frame is None:
+                    continue
+                self._process(frame)
+                await asyncio.sleep(0)      # let the link write and the socket publish
+        finally:
+            await self._shutdown()
+        return self.stats
+
+    async def _shutdown(self) -> None:
+        # Hold: stop streaming (the firmware keeps the last target, then its failsafe holds).
+        for cmd, fut in self._commands:
+            if not fut.done():
+                fut.set_result(CommandResult(False, "controller stopped"))
+        self._commands.clear()
+        if self._link_task is not None:
+            self._link_task.cancel()
+            try:
+                await self._link_task
+            except (asyncio.CancelledError, Exception):
+                pass
+        if self.link is not None:
+            await self.link.close()
+        self.source.stop()
+        self._executor.shutdown(wait=False)
+        if self.notifier is not None:
+            self.notifier.stopping()
+
+    async def _next_frame(self) -> Optional[Frame]:
+        timeout = min(READ_SLICE_S, CAMERA_TIMEOUT_FRAMES / self.cfg.camera.fps)
+        try:
+            if hasattr(self.source, "aread"):
+                frame = await self.source.aread(timeout)
+            else:
+                frame = await asyncio.get_running_loop().run_in_executor(
+                    self._executor, self.source.read, timeout)
+        except SourceError as exc:
+            self._camera_lost(str(exc))
+            self._tick_idle()
+            return None
+        if frame is None:
+            if getattr(self.source, "finished", False):
+                log.info("frame source finished")
+                self._stop.set()
+                return None
+            since = self.clock.now() - (self._last_frame_t if self._last_frame_t is not None
+                                        else self.clock.now())
+            if since > CAMERA_TIMEOUT_FRAMES / self.cfg.camera.fps:
+                self._camera_lost(f"no frame for {since:.2f} s")
+            self._tick_idle()
+            return None
+        self._last_frame_t = self.clock.now()
+        if not self._camera_ok:
+            self._camera_ok = True
+            log.info("camera back")
+            self.message = "camera back"
+        return frame
+
+    def _tick_idle(self) -> None:
+        """Between frames (camera fault): keep the watchdog fed and telemetry fresh."""
+        self._check_link()
+        self._publish_snapshot(None, None)
+
+    # ------------------------------------------------------------------ faults
+
+    def _camera_lost(self, reason: str) -> None:
+        if self._camera_ok:
+            self._camera_ok = False
+            self.stats.camera_faults += 1
+            log.warning("camera lost: %s", reason)
+            self._enter_fault(f"camera: {reason}")
+
+    def _enter_fault(self, reason: str) -> None:
+        if self.state is not State.FAULT:
+            self._resume_state = State.RECOVER if self.tracker.locked else (
+                State.ACQUIRE if self.state is not State.IDLE else State.IDLE)
+            self.stats.faults += 1
+            self._set_state(State.FAULT, reason)
+        self._fault_reason = reason
+
+    def _sync_firmware_clock(self) -> None:
+        """Feed each new STATUS (uptime) to the clock sync; give the servo model the grid."""
+        s = self.link.stats()
+        if s.last_status is None or s.last_status_t_mono == self._last_status_t:
+            return
+        self._last_status_t = s.last_status_t_mono
+        self._clock_sync.add(s.last_status_t_mono, s.last_status.uptime_ms)
+        grid = self._clock_sync.period_grid()
+        if grid is not None:
+            self.core.servo.set_period_grid(*grid, transport_s=self.cfg.control.feedforward.transport_delay_s)
+
+    def _check_link(self) -> None:
+        if self.link is None:
+            return
+        self._sync_firmware_clock()
+        up = self.link.connected and self._link_ready
+        if self._link_was_up and not self.link.connected:
+            self._link_ready = False
+            self._clock_sync.reset()          # a reconnect may be a reset board: new clock
+            self.core.servo.clear_period_grid()
+            self.stats.link_faults += 1
+            reason = self.link.stats().last_error or "link lost"
+            log.warning("serial link lost: %s", reason)
+            self._enter_fault(f"serial: {reason}")
+            if self._link_task is None or self._link_task.done():
+                self._link_task = asyncio.get_running_loop().create_task(self._keep_link(),
+                                                                         name="link-resume")
+        self._link_was_up = self.link.connected and self._link_ready
+        if self.state is State.FAULT and self._camera_ok and (up or self.link is None):
+            self._set_state(self._resume_state, "resumed")
+
+    async def _keep_link(self) -> None:
+        """Connect (retrying with back-off), then clear a latched failsafe and enable.
+
+        The SerialLink reconnects by itself once connected; this task runs again after each
+        loss to re-arm the firmware (a latched failsafe is never cleared by the link alone).
+        """
+        link = self.link
+        backoff = self.cfg.serial.reconnect_backoff_min_s
+        first = not link.connected and link.stats().connects == 0
+        while not self._stop.is_set():
+            try:
+                if first:
+                    await link.connect()
+                    first = False
+                else:
+                    await link.wait_connected(None)
+                hello = link.hello
+                # Start from where the servos are: the firmware's commanded pulses.
+                status = await link.get_status()
+                q_fw = pulse_us_to_angle(np.asarray(status.pulses_us, float), self._cal)
+                if status.failsafe:
+                    await link.clear_failsafe()
+                await link.enable()
+                self.core.reset(np.clip(q_fw, self.core.lower_rad, self.core.upper_rad),
+                                self.clock.now())
+                self._link_ready = True
+                self._link_was_up = True
+                self.message = f"firmware {hello.fw_version_str if hello else '?'} ready"
+                log.info("link up: %s", self.message)
+                if self.notifier is not None:
+                    self.notifier.ready(self.message)
+                return
+            except LinkError as exc:
+                if exc.fatal:
+                    log.error("%s", exc)
+                    link.fatal_error = exc
+                    return
+                if self.state is not State.FAULT:
+                    self.stats.link_faults += 1
+                    self._enter_fault(f"serial: {exc}")
+                if self.notifier is not None:
+                    self.notifier.ready(f"FAULT: {exc}")   # boot must not hang on a missing board
+                log.warning("link: %s (retry in %.1f s)", exc, backoff)
+                await self.clock.sleep(backoff)
+                backoff = min(2 * backoff, self.cfg.serial.reconnect_backoff_max_s)
+
+    # ------------------------------------------------------------------ per frame
+
+    def _process(self, frame: Frame) -> None:
+        t_start = self.clock.now()
+        w0 = time.perf_counter()
+        st = self.stats
+        if st.t_first_frame is None:
+            st.t_first_frame = frame.t_capture_s
+        if self._index_prev >= 0 and frame.index > self._index_prev + 1:
+            st.frames_dropped += frame.index - self._index_prev - 1
+        self._index_prev = frame.index
+        st.frames += 1
+        st.t_last_frame = frame.t_capture_s
+        dt = (frame.t_capture_s - self._t_prev_capture) if self._t_prev_capture is not None \
+            else 1.0 / self.cfg.camera.fps
+        dt = min(max(dt, 1e-4), 0.5)
+        self._t_prev_capture = frame.t_capture_s
+
+        res = self.tracker.update(frame)
+        w1 = time.perf_counter()
+        self._check_link()
+        out = self._state_step(res, frame, dt)
+        w2 = time.perf_counter()
+
+        sent = False
+        if self.state is not State.FAULT and self.link is not None and self._link_ready:
+            sent = self.link.send_joint_targets(out.q_cmd_rad, out.q_rate_rad_s)
+        t_write = self.clock.now()
+        if sent:
+            self.core.commanded(t_write)
+        w3 = time.perf_counter()
+        latency_ms = (t_write - frame.t_capture_s) * 1e3
+        if sent:
+            self._latency.append(latency_ms)
+            st.latencies_ms.append(latency_ms)
+        self._last_out, self._last_result = out, res
+        stage_ms = {"grab": max(0.0, (t_start - frame.t_capture_s) * 1e3),
+                    "track": (w1 - w0) * 1e3, "undistort": res.times.model_ms,
+                    "control": (w2 - w1) * 1e3, "link": (w3 - w2) * 1e3}
+        rec = self.recorder.next_slot()
+        rec["t_s"] = frame.t_capture_s
+        rec["frame_index"] = frame.index
+        rec["state"] = _STATE_INDEX[self.state]
+        rec["n_features"] = res.n
+        err_px = self._error_px(res)
+        # H_cur_to_ref is in normalized coordinates: for a rotating camera it is R up to scale.
+        err_deg = rotation_error_deg(res.H_cur_to_ref, _EYE3) \
+            if (res.locked and res.H_cur_to_ref is not None) else math.nan
+        rec["error_px"] = err_px
+        rec["error_deg"] = err_deg
+        rec["q_cmd_deg"] = np.degrees(out.q_cmd_rad)
+        rec["q_dot_deg_s"] = np.degrees(out.q_dot_rad_s)
+        rec["latency_ms"] = latency_ms if sent else math.nan
+        rec["stage_ms"] = [stage_ms[s] for s in STAGES]
+        if self.frame_hook is not None:
+            self.frame_hook(frame, res, rec)
+        self._publish_snapshot(frame, res, out=out, err_px=err_px, err_deg=err_deg,
+                               latency_ms=latency_ms if sent else math.nan, stage_ms=stage_ms)
+
+    def _error_px(self, res: TrackResult) -> float:
+        if not res.locked or res.n == 0:
+            return math.nan
+        f = math.sqrt(self.K_proc[0, 0] * self.K_proc[1, 1])
+        d = res.xy_norm - res.xy_desired_norm
+        return float(math.sqrt(np.mean(np.sum(d * d, axis=1))) * f)
+
+    def _state_step(self, res: TrackResult, frame: Frame, dt: float) -> ControlOutput:
+        s = self.state
+        det = self.cfg.detector
+        if s is State.ACQUIRE:
+            if res.n >= det.min_acquire:
+                try:
+                    res = self.tracker.lock()
+                except LockError as exc:
+                    log.debug("lock: %s", exc)
+                else:
+                    self.stats.locks += 1
+                    self.core.reset(self.core.q_cmd, frame.t_capture_s)
+                    self._set_state(State.HOLD, f"locked on {res.n} features")
+            return self.core.hold()
+        if s is State.HOLD:
+            if res.lost or not res.locked:
+                self._set_state(State.RECOVER, f"only {res.n_inliers} features")
+                return self.core.hold()
+            return self.core.step(res.xy_norm, res.xy_desired_norm, frame.t_capture_s,
+                                  self.clock.now(), dt)
+        if s is State.RECOVER:
+            if res.locked and not res.lost:
+                self.stats.reacquisitions += 1
+                self.core.reset(self.core.q_cmd, frame.t_capture_s)
+                self._set_state(State.HOLD, f"re-locked on {res.n} features")
+                return self.core.step(res.xy_norm, res.xy_desired_norm, frame.t_capture_s,
+                                      self.clock.now(), dt)
+            return self.core.hold()
+        if s is State.HOME:
+            q = self.core.q_cmd
+            step = np.clip(self._home - q, -HOME_SPEED_RAD_S * dt, HOME_SPEED_RAD_S * dt)
+            self.core.reset(q + step, frame.t_capture_s)
+            if np.max(np.abs(self._home - self.core.q_cmd)) < HOME_DONE_RAD:
+                self._set_state(State.ACQUIRE if self.cfg.control.auto_lock else State.IDLE,
+                                "home reached")
+            return self.core.hold()
+        return self.core.hold()       # IDLE, FAULT
+
+    # ------------------------------------------------------------------ commands
+
+    def _apply_commands(self) -> None:
+        while self._commands:
+            cmd, fut = self._commands.popleft()
+            try:
+                result = self._apply(cmd)
+            except Exception as exc:      # a bad command must never take the loop down
+                log.exception("command %s failed", cmd.kind)
+                result = CommandResult(False, f"{cmd.kind.value}: {exc}")
+            if not fut.done():
+                fut.set_result(result)
+
+    def _apply(self, cmd: Command) -> CommandResult:
+        k = cmd.kind
+        if k is CommandKind.STOP:
+            self._stop.set()
+            return CommandResult(True, "stopping")
+        if k is CommandKind.SET_GAINS:
+            a = cmd.args
+            try:
+                g = parse_config({"calibration": {"file": self.cfg.calibration.file},
+                                  "control": {"gain": {"lambda0": a["lambda0"],
+                                                       "lambda_inf": a["lambda_inf"],
+                                                       "slope": a["slope"]}}},
+                                 "set_gains").control.gain
+            except Exception as exc:
+                return CommandResult(False, str(exc))
+            self.core.set_gains(g.lambda0, g.lambda_inf, g.slope)
+            return CommandResult(True, f"gains {g.lambda0:g}/{g.lambda_inf:g}/{g.slope:g}")
+        if k in (CommandKind.ENABLE, CommandKind.DISABLE):
+            if self.link is None or not self.link.connected:
+                return CommandResult(False, "no serial link")
+            coro = self.link.enable() if k is CommandKind.ENABLE else self.link.disable()
+            asyncio.get_running_loop().create_task(coro)
+            self._link_ready = k is CommandKind.ENABLE
+            return CommandResult(True, "servos on" if k is CommandKind.ENABLE else "servos off")
+        if self.state is State.FAULT and k is not CommandKind.RELEASE:
+            return CommandResult(False, f"in FAULT ({self._fault_reason})")
+        if k is CommandKind.HOLD:
+            if self.tracker.locked:
+                return CommandResult(True, "already holding")
+            try:
+                self.tracker.lock()
+            except LockError as exc:
+                self._set_state(State.ACQUIRE, "hold requested")
+                return CommandResult(True, f"acquiring: {exc}")
+            self.stats.locks += 1
+            self.core.reset(self.core.q_cmd, self.clock.now())
+            self._set_state(State.HOLD, "hold")
+            return CommandResult(True, "holding")
+        if k is CommandKind.RELEASE:
+            self.tracker.unlock()
+            self._set_state(State.IDLE, "released")
+            return CommandResult(True, "released")
+        if k is CommandKind.REACQUIRE:
+            self.tracker.unlock()
+            self._set_state(State.ACQUIRE, "re-acquire")
+            return CommandResult(True, "acquiring")
+        if k is CommandKind.HOME:
+            self.tracker.unlock()
+            self._set_state(State.HOME, "homing")
+            return CommandResult(True, "homing")
+        if k is CommandKind.SAVE_VIEW:
+            return CommandResult(False, "save_view needs the saved-views mode (issue 9)")
+        return CommandResult(False, f"unknown command {k}")
+
+    # ------------------------------------------------------------------ telemetry
+
+    def _set_state(self, state: State, why: str) -> None:
+        if state is not self.state:
+            log.info("%s -> %s (%s)", self.state.value, state.value, why)
+            self.state = state
+        self.message = why
+
+    def _publish_snapshot(self, frame: Optional[Frame], res: Optional[TrackResult], *,
+                          out: Optional[ControlOutput] = None, err_px: float = math.nan,
+                          err_deg: float = math.nan, latency_ms: float = math.nan,
+                          stage_ms: Optional[dict] = None) -> None:
+        now = self.clock.now()
+        prev = self._snap
+        if frame is not None:
+            if self._t_last_frame_wall is not None:
+                self._loop_dt.append(frame.t_capture_s - self._t_last_frame_wall)
+            self._t_last_frame_wall = frame.t_capture_s
+        loop_hz = (len(self._loop_dt) / sum(self._loop_dt)) if self._loop_dt and sum(self._loop_dt) > 0 else 0.0
+        preview = self._preview
+        if frame is not None and now - self._last_preview_t >= PREVIEW_PERIOD_S:
+            self._last_preview_t = now
+            preview = cv2.resize(frame.image, PREVIEW_SIZE, interpolation=cv2.INTER_AREA)
+            self._preview = preview
+        link = self._link_status()
+        p95 = float(np.percentile(self._latency, 95)) if self._latency else math.nan
+        o = out or self._last_out
+        r = res
+        pts = des = None
+        if r is not None and r.n:
+            pts = self.tracker.down.to_processing(r.px).astype(np.float32)
+            des = self.tracker.desired_px(r).astype(np.float32) if r.locked else None
+            if des is not None:
+                des = self.tracker.down.to_processing(des).astype(np.float32)
+        self._snap = Telemetry(
+            t_s=now, frame_index=frame.index if frame is not None else prev.frame_index,
+            state=self.state, loop_hz=loop_hz if frame is not None else prev.loop_hz,
+            latency_ms=latency_ms, latency_p95_ms=p95, stage_ms=stage_ms or {},
+            n_features=r.n if r is not None else 0, error_px=err_px, error_deg=err_deg,
+            q_deg=tuple(np.degrees(o.q_cmd_rad)) if o is not None else prev.q_deg,
+            q_dot_deg_s=tuple(np.degrees(o.q_dot_rad_s)) if o is not None else (0.0, 0.0, 0.0),
+            joint_lower_deg=prev.joint_lower_deg, joint_upper_deg=prev.joint_upper_deg,
+            at_limit=tuple(bool(x) for x in o.at_limit) if o is not None else (False,) * 3,
+            gains=self.core.gains, law=self.core.law, link=link,
+            image_size=self.tracker.down.processing_size, points_px=pts, desired_px=des,
+            preview=preview, message=self.message)
+        if self.notifier is not None:
+            self.notifier.update(self._snap)
+
+    def _link_status(self) -> LinkStatus:
+        if self.link is None:
+            return LinkStatus(error="no link (vision only)")
+        s = self.link.stats()
+        st = s.last_status
+        return LinkStatus(connected=s.connected, port=s.port, firmware_version=s.fw_version or "",
+                          enabled=bool(st.enabled) if st else False,
+                          failsafe=bool(st.failsafe) if st else False,
+                          frames_sent=s.frames_sent, naks=sum(s.naks.values()),
+                          crc_errors=st.crc_errors if st else 0,
+                          rtt_ms=(s.rtt_last_s * 1e3) if s.rtt_last_s is not None else math.nan,
+                          error=s.last_error or "")

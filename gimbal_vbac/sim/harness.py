@@ -1,0 +1,371 @@
+"""Closed-loop simulation harness: the controller against a simulated gimbal, over a real pty.
+
+The controller (gimbal_vbac.app.Controller) runs unchanged; only its frame source, its
+serial port and its clock are simulated:
+
+- the serial link opens a real pty (through a stable symlink, so it can be "unplugged" and
+  reopened like /dev/gimbal-arduino); the other end is served by the simulated firmware
+  (gimbal_vbac.simtarget.SimulatedFirmware), byte for byte the protocol of the real one;
+- the firmware's commanded pulses drive the servo physics (gimbal_vbac.sim.servos), sampled
+  at its 20 ms servo periods, and the true joint angles drive the rendered camera;
+- time is virtual (:class:`VirtualSimSource`): the harness moves the clock from one event to
+  the next (a frame's delivery, a timer of the link), so a run is as fast as the machine
+  allows and identical for the same seed; or real (:class:`RealtimeSimTarget`) for demos.
+
+Fault injection (tests): ``unplug_camera`` / ``unplug_serial`` at scheduled virtual times.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import errno
+import logging
+import math
+import os
+import tempfile
+import threading
+import time
+import tty
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+
+from ..clock import VirtualClock
+from ..config import Config
+from ..frames import Frame, SourceError, SourceStats
+from ..simtarget import SimulatedFirmware
+from . import SimWorld
+
+log = logging.getLogger(__name__)
+
+SERVO_PERIOD_S = 0.020          # firmware servo period (Timer1 at 50 Hz), PROTOCOL.md section 5
+DRAIN_TIMEOUT_S = 2.0           # wall-clock wait for the pty to deliver what the link wrote
+
+
+def _ms(t_s: float) -> int:
+    """Virtual seconds -> firmware milliseconds (floor; 1e-9 s guards float sums)."""
+    return int(math.floor(t_s * 1000.0 + 1e-6))
+
+
+class SimPty:
+    """The firmware's end of a pty, published at a stable symlink path.
+
+    ``unplug`` closes the master side (the host sees the port vanish: reads fail with EIO)
+    and removes the link; ``replug`` creates a fresh pty behind the same path.
+    """
+
+    def __init__(self, directory: str | os.PathLike | None = None):
+        self._tmp = None
+        if directory is None:
+            self._tmp = tempfile.TemporaryDirectory(prefix="gimbal-sim-")
+            directory = self._tmp.name
+        self.path = str(Path(directory) / "ttyGIMBAL")
+        self.master_fd: Optional[int] = None
+        self._slave_fd: Optional[int] = None
+        self.replug()
+
+    @property
+    def plugged(self) -> bool:
+        return self.master_fd is not None
+
+    def replug(self) -> None:
+        if self.master_fd is not None:
+            return
+        master, slave = os.openpty()
+        tty.setraw(slave)                 # no echo, no CR/LF mangling of binary frames
+        os.set_blocking(master, False)
+        tmp = self.path + ".new"
+        if os.path.lexists(tmp):
+            os.unlink(tmp)
+        os.symlink(os.ttyname(slave), tmp)
+        os.replace(tmp, self.path)
+        self.master_fd, self._slave_fd = master, slave
+
+    def unplug(self) -> None:
+        if self.master_fd is None:
+            return
+        try:
+            os.unlink(self.path)
+        except FileNotFoundError:
+            pass
+        os.close(self.master_fd)
+        os.close(self._slave_fd)
+        self.master_fd = self._slave_fd = None
+
+    def read(self) -> bytes:
+        if self.master_fd is None:
+            return b""
+        try:
+            return os.read(self.master_fd, 4096)
+        except BlockingIOError:
+            return b""
+        except OSError as exc:
+            if exc.errno == errno.EIO:     # no process has the slave open right now
+                return b""
+            raise
+
+    def write(self, data: bytes) -> None:
+        if self.master_fd is None or not data:
+            return
+        view = memoryview(data)
+        while view:
+            try:
+                n = os.write(self.master_fd, view)
+            except BlockingIOError:
+                time.sleep(0.0005)
+                continue
+            except OSError as exc:
+                if exc.errno == errno.EIO:
+                    return
+                raise
+            view = view[n:]
+
+    def close(self) -> None:
+        self.unplug()
+        if self._tmp is not None:
+            self._tmp.cleanup()
+            self._tmp = None
+
+
+@dataclass
+class FaultPlan:
+    """Scheduled fault injection: (start_s, duration_s) windows on the virtual clock."""
+
+    camera: tuple[tuple[float, float], ...] = ()
+    serial: tuple[tuple[float, float], ...] = ()
+
+    @staticmethod
+    def active(windows, t: float) -> bool:
+        return any(a <= t < a + d for a, d in windows)
+
+
+class VirtualSimSource:
+    """Frame source of the virtual-time simulation; the controller awaits :meth:`aread`.
+
+    Between two frames it moves the virtual clock through every pending timer deadline of
+    the controller's tasks (the link's heartbeats and status polls, back-off sleeps), running
+    the firmware and the servo physics up to each point first, so every byte the host sends
+    is handled at the virtual time it was sent.
+    """
+
+    def __init__(self, world: SimWorld, cfg: Config, clock: VirtualClock, *,
+                 processing_s: float, faults: FaultPlan | None = None,
+                 pty: SimPty | None = None, firmware: SimulatedFirmware | None = None):
+        self.world = world
+        self.cfg = cfg
+        self.clock = clock
+        self.processing_s = float(processing_s)
+        self.faults = faults or FaultPlan()
+        self.camera = world.make_virtual_camera()
+        self.servos = world.make_servos(0.0)
+        self.fw = firmware or SimulatedFirmware()
+        self.pty = pty or SimPty()
+        self.link = None                  # set by the runner: the SerialLink, for byte counts
+        self._rx_bytes = 0
+        self._lost_bytes = 0              # written by the host into a pty that was unplugged
+        self._tx_bytes = 0                # written by the firmware to the host
+        self._rx_base = 0                 # host bytes_received not from this harness's writes
+        self._period_k = 0
+        self._t_world = 0.0
+        self._reader_fd: Optional[int] = None
+        self.serial_unplugs = 0
+        self.camera_unplugs = 0
+        self._started = False
+
+    # ---- FrameSource-like API used by the controller ----
+
+    @property
+    def size(self) -> tuple[int, int]:
+        return self.camera.size
+
+    @property
+    def stats(self) -> SourceStats:
+        return self.camera.stats
+
+    def start(self) -> None:
+        self._started = True
+        self._attach_reader()
+
+    def stop(self) -> None:
+        self._detach_reader()
+        self.pty.close()
+
+    async def aread(self, timeout_s: float) -> Optional[Frame]:
+        await self._drain()
+        t_now = self.clock.now()
+        t_next = self.camera.next_capture_time()
+        t_target = t_next if t_next - t_now <= timeout_s + 1e-12 else t_now + timeout_s
+        await self._run_timers_until(t_target)
+        self._advance_world(t_target)
+        self.clock.set(t_target)
+        self._apply_faults(t_target)
+        frame = self.camera.advance(t_target, self.servos.q_at)   # SourceError when unplugged
+        if frame is not None:
+            # The controller's processing takes processing_s of virtual time: everything it
+            # stamps and writes for this frame happens then.
+            self.clock.set(frame.t_capture_s + self.processing_s)
+        return frame
+
+    # ---- virtual time ----
+
+    async def _run_timers_until(self, t_target: float) -> None:
+        for _ in range(10000):
+            d = self.clock.next_deadline()
+            if d > t_target:
+                return
+            self._advance_world(d)
+            self.clock.set(d)
+            self._apply_faults(d)
+            for _ in range(3):            # let the woken task run and write
+                await asyncio.sleep(0)
+            await self._drain()
+        raise RuntimeError("simulation harness: timer storm (more than 10000 deadlines per frame)")
+
+    def _advance_world(self, t: float) -> None:
+        """Run the firmware periods and the servo physics up to virtual time t (s)."""
+        if t < self._t_world:
+            return
+        while (self._period_k + 1) * SERVO_PERIOD_S <= t + 1e-9:
+            self._period_k += 1
+            tp = self._period_k * SERVO_PERIOD_S
+            self.servos.advance_to(tp)
+            self.fw.advance_to(_ms(tp))
+            if self.fw.enabled:
+                self.servos.command(np.asarray(self.fw.pulses_us, float))
+        self.servos.advance_to(t)
+        self.fw.advance_to(_ms(t))
+        self._t_world = t
+
+    # ---- the pty ----
+
+    def _attach_reader(self) -> None:
+        if self.pty.master_fd is not None and self._reader_fd is None:
+            asyncio.get_running_loop().add_reader(self.pty.master_fd, self._on_readable)
+            self._reader_fd = self.pty.master_fd
+
+    def _detach_reader(self) -> None:
+        if self._reader_fd is not None:
+            try:
+                asyncio.get_running_loop().remove_reader(self._reader_fd)
+            except (RuntimeError, ValueError):
+                pass
+            self._reader_fd = None
+
+    def _on_readable(self) -> None:
+        data = self.pty.read()
+        if not data:
+            return
+        self._rx_bytes += len(data)
+        t = self.clock.now()
+        self._advance_world(t)
+        reply = self.fw.receive(data)
+        self.pty.write(reply)
+        self._tx_bytes += len(reply)
+
+    async def _drain(self) -> None:
+        """Wait (wall clock) until the firmware has read every byte the host has written and
+        the host has read every reply, so both sides see each byte at the virtual time it
+        was sent, whatever the pty's own timing."""
+        if self.link is None or not self.pty.plugged:
+            return
+        deadline = time.monotonic() + DRAIN_TIMEOUT_S
+        while True:
+            st = self.link.stats()
+            if self._rx_bytes + self._lost_bytes < st.bytes_sent:
+                self._on_readable()
+            elif st.bytes_received - self._rx_base >= self._tx_bytes or not self.link.connected:
+                return
+            if time.monotonic() > deadline:
+                # bytes written into a pty that has since been replaced are gone
+                self._lost_bytes = max(0, st.bytes_sent - self._rx_bytes)
+                self._rx_base = st.bytes_received - self._tx_bytes
+                return
+            await asyncio.sleep(0.0002)
+
+    def _apply_faults(self, t: float) -> None:
+        cam_off = FaultPlan.active(self.faults.camera, t)
+        if cam_off and not self.camera.unplugged:
+            self.camera_unplugs += 1
+            log.info("sim: camera unplugged at %.3f s", t)
+            self.camera.unplug()
+        elif not cam_off and self.camera.unplugged:
+            log.info("sim: camera plugged back at %.3f s", t)
+            self.camera.replug()
+        ser_off = FaultPlan.active(self.faults.serial, t)
+        if ser_off and self.pty.plugged:
+            self.serial_unplugs += 1
+            log.info("sim: serial unplugged at %.3f s", t)
+            self._detach_reader()
+            self.pty.unplug()
+        elif not ser_off and not self.pty.plugged:
+            log.info("sim: serial plugged back at %.3f s", t)
+            self.pty.replug()
+            if self.link is not None:
+                st = self.link.stats()
+                self._lost_bytes = st.bytes_sent - self._rx_bytes
+                self._rx_base = st.bytes_received - self._tx_bytes
+            self._attach_reader()
+
+
+class RealtimeSimTarget:
+    """Wall-clock counterpart for ``--realtime``: a thread serves the pty with the simulated
+    firmware and steps the servo physics at its 20 ms periods; the SimCamera renders from the
+    physics. Time base: seconds since :meth:`start` (the camera's clock too)."""
+
+    def __init__(self, world: SimWorld, pty: SimPty | None = None):
+        self.world = world
+        self.servos = world.make_servos(0.0)
+        self.fw = SimulatedFirmware()
+        self.pty = pty or SimPty()
+        self._stop = threading.Event()
+        self._lock = threading.Lock()
+        self._t0 = None
+        self._thread: Optional[threading.Thread] = None
+        self._period_k = 0
+
+    @property
+    def path(self) -> str:
+        return self.pty.path
+
+    def now(self) -> float:
+        return time.monotonic() - self._t0
+
+    def q_at(self, t_s: float) -> np.ndarray:
+        with self._lock:
+            return self.servos.q_at(t_s)
+
+    def start(self, t0_mono: float) -> None:
+        self._t0 = t0_mono
+        self._thread = threading.Thread(target=self._run, name="sim-firmware", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        import select
+        while not self._stop.is_set():
+            t = self.now()
+            next_p = (self._period_k + 1) * SERVO_PERIOD_S
+            fd = self.pty.master_fd
+            r, _, _ = select.select([fd], [], [], max(0.0, next_p - t))
+            with self._lock:
+                t = self.now()
+                while (self._period_k + 1) * SERVO_PERIOD_S <= t:
+                    self._period_k += 1
+                    tp = self._period_k * SERVO_PERIOD_S
+                    self.servos.advance_to(tp)
+                    self.fw.advance_to(_ms(tp))
+                    if self.fw.enabled:
+                        self.servos.command(np.asarray(self.fw.pulses_us, float))
+                self.servos.advance_to(t)
+                self.fw.advance_to(_ms(t))
+                if r:
+                    data = self.pty.read()
+                    if data:
+                        self.pty.write(self.fw.receive(data))
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=1.0)
+        self.pty.close()
