@@ -70,7 +70,7 @@ __all__ = ["CornerDetector", "FeatureTracker", "TrackResult", "StageTimes", "Vis
 log = logging.getLogger(__name__)
 
 # cv2.cornerSubPix termination: sub-pixel corners to 0.001 px or 30 iterations.
-_SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.001)
+_SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 10, 0.01)
 # Gauss-Newton Hessian of a patch below this (grey levels^2 per pixel) is flat: no feature.
 _MIN_PATCH_EIGEN = 1.0
 # New features get their desired position from the rotation+zoom model instead of the
@@ -164,7 +164,7 @@ def homography_transform(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
 
 
 def fit_rotation_zoom(ref_xy: np.ndarray, cur_xy: np.ndarray, H0: np.ndarray,
-                      iterations: int = 6) -> tuple[np.ndarray, float]:
+                      iterations: int = 3) -> tuple[np.ndarray, float]:
     """Least-squares M = diag(s, s, 1) R mapping normalized ref -> cur points; (M, rms).
 
     The image motion of a camera that only rotates (R) and zooms (s, about the principal
@@ -308,6 +308,9 @@ class CornerDetector:
             raise VisionError(f"{cfg.mask_file}: detector.mask_file: expected some non-zero "
                               f"(allowed) pixels, got none")
         self.bbox = (int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1)
+        pad = cfg.block_size // 2 + 2
+        self._roi = (max(0, self.bbox[0] - pad), max(0, self.bbox[1] - pad),
+                     min(self.width, self.bbox[2] + pad), min(self.height, self.bbox[3] + pad))
         self._mask = np.empty_like(self.region_mask)
 
     def _region_mask(self) -> np.ndarray:
@@ -349,14 +352,16 @@ class CornerDetector:
             for x, y in np.asarray(avoid_px).reshape(-1, 2):
                 cv2.circle(mask, (int(round(x)), int(round(y))), r, 0, -1)
         # all candidates (maxCorners=0: the cost is the corner score, not the count), so the
-        # grid buckets can choose among them
+        # grid buckets can choose among them; scores only computed in the region's bounding
+        # box (padded so the corner scores in it see real neighbours)
+        x0, y0, x1, y1 = self._roi
         pts = cv2.goodFeaturesToTrack(
-            image, maxCorners=0, qualityLevel=cfg.quality_level,
-            minDistance=cfg.min_distance_px, mask=mask, blockSize=cfg.block_size,
+            image[y0:y1, x0:x1], maxCorners=0, qualityLevel=cfg.quality_level,
+            minDistance=cfg.min_distance_px, mask=mask[y0:y1, x0:x1], blockSize=cfg.block_size,
             useHarrisDetector=cfg.method == "harris", k=cfg.harris_k)
         if pts is None or len(pts) == 0:
             return np.zeros((0, 2), np.float32)
-        pts = pts.reshape(-1, 2)
+        pts = pts.reshape(-1, 2) + np.array([x0, y0], np.float32)
         pts = pts[self._spread(pts, max_count)]
         if cfg.subpix and len(pts):
             win = cfg.subpix_window_px
@@ -477,6 +482,10 @@ class FeatureTracker:
         # homogeneous grid offsets (P*P, 3): (u, v, 1)
         self._gridh = np.stack([gu.ravel(), gv.ravel(), np.ones(p * p, np.float32)], 1)
         self._M = np.empty((0, 2, 3), np.float32)
+        # the same grid with a one-pixel border, row-major (P+2)^2 offsets, for the templates
+        gb = np.arange(p + 2, dtype=np.float32) - (r + 1)
+        gbu, gbv = np.meshgrid(gb, gb)
+        self._grid_border = np.stack([gbu.ravel(), gbv.ravel()], 1)
         self._margin = max(r + 2.0, 2.0)
         pw, ph = self.down.processing_size
         self._bounds = (self._margin, self._margin, pw - 1 - self._margin, ph - 1 - self._margin)
@@ -679,12 +688,15 @@ class FeatureTracker:
 
     def _templates(self, proc: np.ndarray, pts: np.ndarray):
         """Birth templates for the inverse-compositional refinement."""
+        # one (P+2) x (P+2) sample per feature: the patch and its central differences
+        n, p = len(pts), self._patch
         c = pts.astype(np.float32)
-        T = self._sample(proc, c, None)
-        dx = np.array([1.0, 0.0], np.float32)
-        dy = np.array([0.0, 1.0], np.float32)
-        gx = 0.5 * (self._sample(proc, c + dx, None) - self._sample(proc, c - dx, None))
-        gy = 0.5 * (self._sample(proc, c + dy, None) - self._sample(proc, c - dy, None))
+        m = (c[:, None, :] + self._grid_border[None]).astype(np.float32)
+        big = cv2.remap(proc, m, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        big = big.reshape(n, p + 2, p + 2).astype(np.float32)
+        T = np.ascontiguousarray(big[:, 1:-1, 1:-1]).reshape(n, -1)
+        gx = (0.5 * (big[:, 1:-1, 2:] - big[:, 1:-1, :-2])).reshape(n, -1)
+        gy = (0.5 * (big[:, 2:, 1:-1] - big[:, :-2, 1:-1])).reshape(n, -1)
         T -= T.mean(1, keepdims=True)
         gx -= gx.mean(1, keepdims=True)
         gy -= gy.mean(1, keepdims=True)
