@@ -308,7 +308,7 @@ class SlewConfig:
     max_accel_deg_s2: float = opt(120.0, "Peak angular acceleration of a planned slew.",
                                   unit="deg/s^2", gt=0, le=100000)
     min_duration_s: float = opt(0.3, "Shortest planned slew.", unit="s", gt=0, le=60)
-    gain: float = opt(5.0, "Feedback gain lambda on the error to the planned features s*(t).",
+    gain: float = opt(8.0, "Feedback gain lambda on the error to the planned features s*(t).",
                       unit="1/s", gt=0, le=1000)
     lead_s: float = opt(0.045, "Feed-forward lead: camera latency + actuation delay + servo lag "
                                "(the planned motion is commanded this much ahead of the frame's "
@@ -318,15 +318,17 @@ class SlewConfig:
                                   "in the current one.")
     point_min_deg: float = opt(0.5, "Joint moves smaller than this are skipped.", unit="deg",
                                ge=0, le=180)
-    settle_s: float = opt(0.08, "Wait after a planned move before the view is matched again "
-                                "(latency and servo lag).", unit="s", ge=0, le=10)
+    settle_s: float = opt(0.05, "Wait after a planned move before the view is matched again "
+                                "(what the lead does not cover of latency and servo lag).",
+                          unit="s", ge=0, le=10)
     refine_at: float = opt(0.8, "Fraction of the planned rotation at which the saved view is "
                                 "matched again and the rest of the path re-planned (the first "
                                 "match ignores the parallax of the wrist offset); 0 = never.",
                            ge=0, lt=1)
-    done_tolerance_deg: float = opt(0.05, "Slew done when the matched rotation to the saved view "
-                                          "is below this after the planned time.", unit="deg",
-                                    gt=0, le=10)
+    done_tolerance_deg: float = opt(0.08, "Slew done when the matched rotation to the saved view "
+                                          "is below this after the planned time (the servos' "
+                                          "0.5 us pulse quantum is 0.05 deg per joint).",
+                                    unit="deg", gt=0, le=10)
     max_corrections: int = opt(2, "Short corrective slews after the planned one before giving up.",
                                ge=0, le=100)
     match_attempts: int = opt(15, "Frames in a row the saved view may fail to match before the "

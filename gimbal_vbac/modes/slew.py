@@ -1,0 +1,535 @@
+"""Planned slews to a saved view: joint pointing, then a geodesic tracked in the image.
+
+A slew (:class:`SlewController`) runs these phases:
+
+1. ``point``: a joint-space move to the view's joint angles, quintic in time (zero end
+   velocity and acceleration), its duration set by ``modes.slew.max_rate_deg_s`` and
+   ``max_accel_deg_s2``; open loop. Skipped when the joints are already there (for example
+   when the base, not the gimbal, has turned since the view was saved), or, with
+   ``point_first: false``, unless the saved image is not found in the current one.
+2. ``match``: the saved image is found in the current frame (:func:`views.match_view`),
+   giving the rotation R = c_view <- c_now (for a rotating camera the normalized homography
+   is H ~ R) and the homography itself.
+3. ``track``: the camera follows the geodesic R(t) = exp(tau(t) log R) (DESIGN.md section 3;
+   the relay-image interpolation paper, 001, with N = 1): c_start R c(t) = exp(rho(t) theta),
+   theta = log(R^T), with the quintic time-scaling tau of the polynomial planning of the
+   affine visual-servoing paper (004, section III-B). Every tracked feature gets its planned
+   trajectory: with x its position in the start view,
+
+       s*(t) = pi(exp(rho theta)^T x) + rho(t) (pi(H x) - pi(R x)),
+
+   the first term the feature moved along R(t); the second blends in what the homography
+   says beyond a pure rotation (the parallax of the 3 cm wrist offset, 1.4 % of the angle),
+   so s*(end) is where the saved view shows the feature. The law (eq. 23 of 001, in joint
+   space) is feed-forward plus feedback with L at the current desired features:
+
+       q_dot = J^+ (s*_dot(t + lead) - lambda (s - s*(t))),   J = L(s*(t), Z) cVe eJe(q).
+
+   At ``refine_at`` of the rotation the view is matched again (LK from the stored corners,
+   seeded by the tracker's homography: about 3 ms) and the rest of the path re-planned from
+   the current frame on the same time-scaling, so the velocity stays continuous.
+4. At the planned end (+ ``settle_s``) a last match: within ``done_tolerance_deg`` the slew
+   is ``done`` (the setpoint keeps holding the final features); else a short corrective
+   slew, at most ``max_corrections`` times.
+
+Time: ``t_s`` given to :meth:`SlewController.step` is the frame's *exposure* time (capture
+stamp minus camera latency); the plan runs on it, and the feed-forward looks ``lead_s``
+ahead (camera latency + actuation delay + servo lag) so the servos are where the plan is.
+
+Features: the TrackResult of the app's FeatureTracker. Its reference view must stay the
+same during a visual phase: the controller asks for a relock on the frame it matches on
+(:attr:`SlewController.relock_requested`), maps the tracker's reference coordinates to the
+plan's start view through the homography of that frame, and fails the slew if the
+tracker's reference changes afterwards (locks/relocks counters).
+
+Pure: numpy and OpenCV on arrays; no I/O. Angles rad, rates rad/s, times s.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+
+from ..camera_model import CameraModel
+from ..config import Config, SlewConfig
+from ..control import ControlOutput
+from ..ibvs import damped_pinv, interaction_matrix
+from ..kinematics import rotation_angle, so3_exp, so3_log
+from ..vision import homography_transform
+from ._common import Wrist, hold_output, make_output
+from .views import MatchError, SavedView, ViewMatch, match_view
+
+__all__ = ["quintic", "quintic_duration", "GeodesicPlan", "plan_geodesic", "JointPlan",
+           "SlewController", "planned_inside", "slew_report", "PHASES",
+           "QUINTIC_PEAK_RATE", "QUINTIC_PEAK_ACCEL"]
+
+#: SlewController.phase values.
+PHASES = ("idle", "point", "match", "track", "done", "failed")
+
+#: max of dtau/ds of the quintic (at s = 1/2) and of |d2tau/ds2| (at s = 1/2 +- sqrt(3)/6).
+QUINTIC_PEAK_RATE = 15.0 / 8.0
+QUINTIC_PEAK_ACCEL = 10.0 / math.sqrt(3.0)
+
+
+def quintic(s) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Quintic time-scaling tau(s) = 10 s^3 - 15 s^4 + 6 s^5 on s in [0, 1] (clipped), with
+    tau' and tau'': tau(0) = 0, tau(1) = 1, zero velocity and acceleration at both ends."""
+    s = np.clip(np.asarray(s, float), 0.0, 1.0)
+    s2 = s * s
+    tau = s2 * s * (10.0 - 15.0 * s + 6.0 * s2)
+    d1 = 30.0 * s2 * (1.0 - s) ** 2
+    d2 = 60.0 * s * (1.0 - s) * (1.0 - 2.0 * s)
+    return tau, d1, d2
+
+
+def quintic_duration(angle_rad: float, max_rate_rad_s: float, max_accel_rad_s2: float,
+                     min_duration_s: float) -> float:
+    """Shortest quintic move of ``angle_rad`` within the rate and acceleration limits (s).
+
+    Peak rate 15/8 angle/T, peak acceleration 10/sqrt(3) angle/T^2, so
+    T = max(15/8 angle / w_max, sqrt(10/sqrt(3) angle / a_max), T_min).
+    """
+    a = abs(float(angle_rad))
+    return max(QUINTIC_PEAK_RATE * a / max_rate_rad_s,
+               math.sqrt(QUINTIC_PEAK_ACCEL * a / max_accel_rad_s2), float(min_duration_s))
+
+
+@dataclass(frozen=True)
+class JointPlan:
+    """Quintic joint-space move q_from -> q_to over [t0_s, t0_s + duration_s]."""
+
+    t0_s: float
+    duration_s: float
+    q_from: np.ndarray
+    q_to: np.ndarray
+
+    @property
+    def end_s(self) -> float:
+        return self.t0_s + self.duration_s
+
+    def at(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """(q, q_dot) at t_s (rad, rad/s)."""
+        tau, d1, _ = quintic((t_s - self.t0_s) / self.duration_s)
+        dq = self.q_to - self.q_from
+        return self.q_from + float(tau) * dq, float(d1) / self.duration_s * dq
+
+
+@dataclass(frozen=True)
+class GeodesicPlan:
+    """A planned camera rotation, c_start R c(t) = exp(rho(t) theta), and its features.
+
+    t0_s, duration_s: the quintic time-scaling tau((t - t0) / T) of the original plan;
+    tau_from: tau when this (re-)plan starts (0 for a fresh plan; a re-plan keeps the
+    original scaling, rho = (tau - tau_from) / (1 - tau_from), so the velocity is continuous);
+    theta: (3,) rotation vector start -> goal in the start camera frame (rad);
+    H_goal: (3, 3) normalized homography start view -> goal view (None: pure rotation).
+    """
+
+    t0_s: float
+    duration_s: float
+    tau_from: float
+    theta: np.ndarray
+    H_goal: Optional[np.ndarray] = None
+
+    @property
+    def end_s(self) -> float:
+        return self.t0_s + self.duration_s
+
+    @property
+    def angle_rad(self) -> float:
+        return float(np.linalg.norm(self.theta))
+
+    def progress(self, t_s: float) -> tuple[float, float]:
+        """(rho, rho_dot) at t_s: 0 -> 1 over the (re-)plan."""
+        tau, d1, _ = quintic((t_s - self.t0_s) / self.duration_s)
+        k = 1.0 / (1.0 - self.tau_from)
+        return float(np.clip((tau - self.tau_from) * k, 0.0, 1.0)), float(d1) * k / self.duration_s
+
+    def rotation(self, t_s: float) -> np.ndarray:
+        """c_start R c(t) (3, 3)."""
+        return so3_exp(self.progress(t_s)[0] * self.theta)
+
+    def omega(self, t_s: float) -> np.ndarray:
+        """Planned camera angular velocity (rad/s) in the camera frame c(t) (= theta rho_dot:
+        the axis is fixed, so it has the same coordinates in every frame along the path)."""
+        return self.theta * self.progress(t_s)[1]
+
+    def features(self, x_start: np.ndarray, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """Planned features s*(t) and their rates s*_dot(t), (N, 2) each, of features at
+        normalized x_start (N, 2) in the start view."""
+        rho, rho_dot = self.progress(t_s)
+        P = so3_exp(rho * self.theta)
+        xh = np.empty((x_start.shape[0], 3))
+        xh[:, :2] = x_start
+        xh[:, 2] = 1.0
+        X = xh @ P                               # rows: (P^T x)^T, the directions in c(t)
+        s = X[:, :2] / X[:, 2:3]
+        w = self.theta * rho_dot
+        x, y = s[:, 0], s[:, 1]
+        sd = np.empty_like(s)
+        # rotational columns of the point interaction matrix: static points, rotating camera
+        sd[:, 0] = x * y * w[0] - (1.0 + x * x) * w[1] + y * w[2]
+        sd[:, 1] = (1.0 + y * y) * w[0] - x * y * w[1] - x * w[2]
+        if self.H_goal is not None:
+            Xg = xh @ so3_exp(self.theta)        # pi(R x): end of the pure rotation
+            d = homography_transform(self.H_goal, x_start) - Xg[:, :2] / Xg[:, 2:3]
+            s += rho * d
+            sd += rho_dot * d
+        return s, sd
+
+
+def plan_geodesic(R_goal_from_start: np.ndarray, t0_s: float, cfg: SlewConfig,
+                  H_goal: Optional[np.ndarray] = None) -> GeodesicPlan:
+    """A fresh plan of the rotation R = c_goal <- c_start (x_goal ~ R x_start)."""
+    theta = so3_log(np.asarray(R_goal_from_start, float).T)
+    T = quintic_duration(float(np.linalg.norm(theta)), math.radians(cfg.max_rate_deg_s),
+                         math.radians(cfg.max_accel_deg_s2), cfg.min_duration_s)
+    return GeodesicPlan(float(t0_s), T, 0.0, theta, H_goal)
+
+
+def replan(plan: GeodesicPlan, R_goal_from_now: np.ndarray, t_s: float,
+           H_goal: Optional[np.ndarray] = None) -> GeodesicPlan:
+    """The rest of ``plan`` from t_s toward a newly measured goal, on the same time-scaling."""
+    tau, _, _ = quintic((t_s - plan.t0_s) / plan.duration_s)
+    return GeodesicPlan(plan.t0_s, plan.duration_s, float(min(tau, 1.0 - 1e-6)),
+                        so3_log(np.asarray(R_goal_from_now, float).T), H_goal)
+
+
+def planned_inside(plan: GeodesicPlan, x_start: np.ndarray, camera: CameraModel,
+                   margin_px: float = 0.0, samples: int = 33) -> np.ndarray:
+    """(N,) bool: the planned path of each feature stays inside the camera's image (with a
+    margin), checked at ``samples`` instants from start to end."""
+    ok = np.ones(x_start.shape[0], bool)
+    w, h = camera.size
+    for t in np.linspace(plan.t0_s, plan.end_s, samples):
+        s, _ = plan.features(x_start, t)
+        px = camera.project(s)
+        ok &= (px[:, 0] >= margin_px) & (px[:, 0] <= w - 1 - margin_px) & \
+              (px[:, 1] >= margin_px) & (px[:, 1] <= h - 1 - margin_px)
+    return ok
+
+
+def _apply_h(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    xh = xy @ H[:2, :2].T + H[:2, 2]
+    z = xy @ H[2, :2] + H[2, 2]
+    return xh / z[:, None]
+
+
+class SlewController:
+    """Slew to a saved view (see the module docstring for the phases).
+
+    cfg: the whole Config (modes.slew, modes.views, kinematics, servos, control.depth_m and
+    damping). camera: calibration at the capture size (the frames given to :meth:`step`).
+
+    Use: :meth:`start` with the view and the current setpoint, then :meth:`step` every frame
+    with the TrackResult, the frame's exposure time, the frame period and the capture image.
+    Read :attr:`phase`, :attr:`done`, :attr:`failed` (with :attr:`reason`),
+    :attr:`relock_requested`, :attr:`planned_time_s` after each step.
+    """
+
+    def __init__(self, cfg: Config, camera: CameraModel):
+        self.cfg = cfg.modes.slew
+        self.views_cfg = cfg.modes.views
+        self.camera = camera
+        self.wrist = Wrist(cfg)
+        self.depth_m = float(cfg.control.depth_m)
+        self.damping = float(cfg.control.damping)
+        self.max_rate = math.radians(self.cfg.max_rate_deg_s)
+        self.max_accel = math.radians(self.cfg.max_accel_deg_s2)
+        self.reset(self.wrist.home_rad, 0.0)
+
+    # ------------------------------------------------------------------ state
+    def reset(self, q_cmd_rad, t_s: float = 0.0) -> None:
+        """Idle at setpoint q_cmd_rad (no view)."""
+        self.q_cmd = np.array(q_cmd_rad, float)
+        self.view: Optional[SavedView] = None
+        self.phase = "idle"
+        self.reason = ""
+        self.converged = False
+        self.relock_requested = False
+        self.corrections = 0
+        self.last_match: Optional[ViewMatch] = None
+        self.t_start_s = float(t_s)
+        self.t_done_s: Optional[float] = None
+        self._joint: Optional[JointPlan] = None
+        self._plan: Optional[GeodesicPlan] = None
+        self._point_s = 0.0
+        self._visual_s = 0.0
+        self._pointed = False
+        self._refined = False
+        self._attempts = 0
+        self._ref_H = np.eye(3)           # tracker reference -> plan start view (normalized)
+        self._ref_count = (0, 0)          # (locks, relocks) of the tracker at plan time
+        self._match_H = np.eye(3)         # plan start view -> saved view (normalized)
+
+    @property
+    def done(self) -> bool:
+        return self.phase == "done"
+
+    @property
+    def failed(self) -> bool:
+        return self.phase == "failed"
+
+    @property
+    def active(self) -> bool:
+        return self.phase in ("point", "match", "track")
+
+    @property
+    def planned_time_s(self) -> float:
+        """Planned duration (s): the pointing move plus the first visual plan (corrections
+        excluded); grows when the visual plan is made."""
+        return self._point_s + self._visual_s
+
+    @property
+    def plan(self) -> Optional[GeodesicPlan]:
+        return self._plan
+
+    def start(self, view: SavedView, q_cmd_rad, t_s: float) -> None:
+        """Begin a slew to ``view`` from setpoint q_cmd_rad at (exposure) time t_s."""
+        self.reset(q_cmd_rad, t_s)
+        self.view = view
+        q_to, _ = self.wrist.clamp(np.asarray(view.q_rad, float))
+        if self.cfg.point_first:
+            self._start_point(q_to, t_s)
+        else:
+            self._enter_match()
+
+    def cancel(self, reason: str = "cancelled") -> None:
+        """Stop the slew where it is (hold)."""
+        if self.active:
+            self._fail(reason)
+
+    def _start_point(self, q_to: np.ndarray, t_s: float) -> None:
+        self._pointed = True
+        dq = float(np.max(np.abs(q_to - self.q_cmd)))
+        if dq < math.radians(self.cfg.point_min_deg):
+            self._enter_match()
+            return
+        T = quintic_duration(dq, self.max_rate, self.max_accel, self.cfg.min_duration_s)
+        self._joint = JointPlan(float(t_s), T, self.q_cmd.copy(), q_to)
+        self._point_s = T
+        self.phase = "point"
+
+    def _enter_match(self) -> None:
+        self.phase = "match"
+        self._attempts = 0
+        self.relock_requested = True
+
+    def _fail(self, reason: str) -> None:
+        self.phase = "failed"
+        self.reason = reason
+        self.relock_requested = False
+
+    def _finish(self, t_s: float, converged: bool, reason: str = "") -> None:
+        self.phase = "done"
+        self.converged = converged
+        self.reason = reason
+        self.t_done_s = float(t_s)
+
+    # ------------------------------------------------------------------ per frame
+    def step(self, track, t_s: float, dt_s: float, image: Optional[np.ndarray] = None) -> ControlOutput:
+        """One frame. track: TrackResult (or None); t_s: exposure time of the frame (s);
+        dt_s: time since the previous step (s, > 0); image: the capture frame (uint8 grey),
+        needed when the view is matched (the controller ignores it otherwise)."""
+        if not (dt_s > 0 and math.isfinite(dt_s)):
+            raise ValueError(f"dt_s must be a finite time > 0 s, got {dt_s}")
+        t_s = float(t_s)
+        if self.phase == "point":
+            return self._point_step(t_s)
+        if self.phase == "match":
+            return self._match_step(track, t_s, image)
+        if self.phase in ("track", "done"):
+            return self._track_step(track, t_s, dt_s, image)
+        return hold_output(self.wrist, self.q_cmd)
+
+    def _point_step(self, t_s: float) -> ControlOutput:
+        jp = self._joint
+        q, qd = jp.at(t_s + self.cfg.lead_s)
+        q, at_limit = self.wrist.clamp(q)
+        self.q_cmd = q
+        if t_s >= jp.end_s + self.cfg.settle_s:
+            self._enter_match()
+            qd = np.zeros(3)
+        return make_output(q, qd, at_limit, 0.0, math.nan, q_rate_rad_s=qd,
+                           horizon_s=self.cfg.lead_s)
+
+    def _track_usable(self, track) -> bool:
+        return (track is not None and getattr(track, "locked", False)
+                and track.H_cur_to_ref is not None and not getattr(track, "lost", False)
+                and track.n >= 4)
+
+    def _match_step(self, track, t_s: float, image) -> ControlOutput:
+        # Any locked, tracking TrackResult will do; relock_requested only asks the app for a
+        # fresh reference (after a pointing move the old one is out of view).
+        hold = hold_output(self.wrist, self.q_cmd)
+        if image is None or not self._track_usable(track):
+            return self._count_attempt(t_s, "no locked track or frame to match on") or hold
+        try:
+            m = match_view(self.view, image, self.camera, self.views_cfg)
+        except MatchError as exc:
+            return self._count_attempt(t_s, str(exc)) or hold
+        self.relock_requested = False
+        self.last_match = m
+        if m.angle_deg <= self.cfg.done_tolerance_deg:
+            self._finish(t_s, True)
+            self._begin_plan(track, m, t_s, fresh=True, hold_only=True)
+            return hold
+        self._begin_plan(track, m, t_s, fresh=True)
+        self._visual_s = self._plan.duration_s
+        self.phase = "track"
+        return hold
+
+    def _count_attempt(self, t_s: float, reason: str) -> Optional[ControlOutput]:
+        self._attempts += 1
+        if not self.cfg.point_first and not self._pointed and self.view is not None:
+            q_to, _ = self.wrist.clamp(np.asarray(self.view.q_rad, float))
+            self._start_point(q_to, t_s)        # not found here: point by the joints first
+            return None
+        if self._attempts >= self.cfg.match_attempts:
+            self._fail(f"saved view {self.view.name!r} not found: {reason}")
+        return None
+
+    def _begin_plan(self, track, m: ViewMatch, t_s: float, fresh: bool,
+                    hold_only: bool = False) -> None:
+        """Plan (or re-plan) from this frame: the tracker reference -> this view mapping."""
+        H = np.asarray(track.H_cur_to_ref, float)
+        self._ref_H = np.linalg.inv(H)
+        self._ref_H /= self._ref_H[2, 2]
+        self._ref_count = (int(track.locks), int(track.relocks))
+        self._match_H = m.H
+        self._attempts = 0
+        if hold_only:
+            # already there: hold the features where the saved view has them
+            self._plan = GeodesicPlan(t_s - 1.0, 1.0, 0.0, so3_log(m.R.T), m.H)
+        elif fresh or self._plan is None or t_s >= self._plan.end_s:
+            self._plan = plan_geodesic(m.R, t_s, self.cfg, m.H)
+            # corrections are small: the parallax a re-match would remove is 1.4 % of them
+            self._refined = self.cfg.refine_at <= 0.0 or self.corrections > 0
+        else:
+            self._plan = replan(self._plan, m.R, t_s, m.H)
+
+    def _rematch(self, track, image) -> Optional[ViewMatch]:
+        """Match the saved view again, seeded with start->view composed with the tracker's
+        current->start homography (LK refinement only: a few ms)."""
+        if image is None:
+            return None
+        H_cur_to_start = self._ref_H @ np.asarray(track.H_cur_to_ref, float)
+        guess = self._match_H @ H_cur_to_start
+        try:
+            return match_view(self.view, image, self.camera, self.views_cfg, guess_H=guess)
+        except MatchError:
+            try:
+                return match_view(self.view, image, self.camera, self.views_cfg)
+            except MatchError:
+                return None
+
+    def _track_step(self, track, t_s: float, dt_s: float, image) -> ControlOutput:
+        cfg = self.cfg
+        if track is not None and (int(track.locks), int(track.relocks)) != self._ref_count:
+            self._fail("the tracker's reference changed during the slew")
+            return hold_output(self.wrist, self.q_cmd)
+        plan = self._plan
+        usable = self._track_usable(track) and track.n >= cfg.min_features
+        if self.phase == "track" and not usable and t_s >= plan.end_s + cfg.settle_s:
+            self._attempts += 1                   # cannot check the end without features
+            if self._attempts >= cfg.match_attempts:
+                self._finish(t_s, False, "no tracked features at the end of the slew")
+        if self.phase == "track" and usable:
+            rho, _ = plan.progress(t_s)
+            if not self._refined and plan.tau_from == 0.0 and rho >= cfg.refine_at:
+                self._refined = True
+                m = self._rematch(track, image)
+                if m is not None:
+                    self.last_match = m
+                    self._begin_plan(track, m, t_s, fresh=False)
+                    plan = self._plan
+            elif t_s >= plan.end_s + cfg.settle_s:
+                m = self._rematch(track, image)
+                # features still short of their planned end (rms, ~rad): the feedback is
+                # closing the lag of the path; a correction only when they are there
+                x_start = _apply_h(self._ref_H, np.asarray(track.xy_desired_norm, float))
+                s_end, _ = plan.features(x_start, plan.end_s)
+                lag = float(np.sqrt(np.mean(np.sum((track.xy_norm - s_end) ** 2, 1))))
+                arrived = lag < 0.5 * math.radians(cfg.done_tolerance_deg)
+                if m is None:
+                    self._attempts += 1
+                    if self._attempts >= cfg.match_attempts:
+                        self._finish(t_s, False, "saved view lost at the end of the slew")
+                else:
+                    self.last_match = m
+                    if m.angle_deg <= cfg.done_tolerance_deg:
+                        self._finish(t_s, True)
+                    elif not arrived and self._attempts < cfg.match_attempts:
+                        self._attempts += 1
+                    elif self.corrections < cfg.max_corrections:
+                        self.corrections += 1
+                        self._begin_plan(track, m, t_s, fresh=True)
+                    else:
+                        self._finish(t_s, False, f"{m.angle_deg:.3f} deg off after "
+                                                 f"{self.corrections} corrections")
+                    plan = self._plan
+        t_ff = t_s + cfg.lead_s
+        VJ = self.wrist.camera_jacobian(self.q_cmd)
+        if not usable:
+            if self.phase == "done":
+                return hold_output(self.wrist, self.q_cmd)
+            # no image feedback: follow the plan open loop (joint rates of the planned omega)
+            q_ff = damped_pinv(VJ[3:], self.damping) @ plan.omega(t_ff)
+            q_new, at_limit = self.wrist.integrate(self.q_cmd, q_ff, dt_s)
+            self.q_cmd = q_new
+            return make_output(q_new, q_ff, at_limit, 0.0, math.nan, q_rate_rad_s=q_ff,
+                               horizon_s=cfg.lead_s)
+        x_start = _apply_h(self._ref_H, np.asarray(track.xy_desired_norm, float))
+        s = np.asarray(track.xy_norm, float)
+        s_star, _ = plan.features(x_start, t_s)
+        _, sd_ff = plan.features(x_start, t_ff)
+        e = (s - s_star).reshape(-1)
+        J = interaction_matrix(s_star, self.depth_m) @ VJ
+        J_pinv = damped_pinv(J, self.damping)
+        q_ff = J_pinv @ sd_ff.reshape(-1)
+        q_dot = q_ff - cfg.gain * (J_pinv @ e)
+        q_new, at_limit = self.wrist.integrate(self.q_cmd, q_dot, dt_s)
+        self.q_cmd = q_new
+        return make_output(q_new, q_dot, at_limit, cfg.gain, float(np.linalg.norm(e)),
+                           q_rate_rad_s=q_ff, horizon_s=cfg.lead_s)
+
+
+def slew_report(t_s, R_wc, R_goal, t_start_s: float, planned_time_s: float,
+                tolerance_deg: float = 0.1) -> dict:
+    """Report fields of the slew mode from ground truth.
+
+    t_s (K,), R_wc (K, 3, 3): true camera orientations from the slew's start on; R_goal: the
+    saved view's true orientation. ``slew_time_s``: from t_start_s until the error enters and
+    stays below tolerance_deg (None if it never does); ``final_error_deg``: error of the last
+    sample; ``overshoot_deg``: how far the camera went past the goal along the direction of
+    the initial error (0 if never); ``planned_time_s``: as given.
+    """
+    t = np.asarray(t_s, float)
+    R = np.asarray(R_wc, float)
+    sel = t >= t_start_s
+    t, R = t[sel], R[sel]
+    if t.size == 0:
+        return {"slew_time_s": None, "planned_time_s": float(planned_time_s),
+                "final_error_deg": None, "overshoot_deg": None}
+    # remaining rotation goal -> current, in the goal frame: log(R_goal^T R(t))
+    rel = np.einsum("ji,kjl->kil", np.asarray(R_goal, float), R)
+    err = np.degrees(np.asarray(rotation_angle(rel))).reshape(-1)
+    r = so3_log(rel)
+    r0 = r[0]
+    n0 = float(np.linalg.norm(r0))
+    overshoot = 0.0
+    if n0 > 1e-9:
+        along = r @ (r0 / n0)                     # > 0: on the start side of the goal
+        overshoot = max(0.0, -math.degrees(float(along.min())))
+    above = np.flatnonzero(~(err < tolerance_deg))
+    if above.size == 0:
+        settle = 0.0
+    elif above[-1] == err.size - 1:
+        settle = None
+    else:
+        settle = float(t[above[-1] + 1] - t_start_s)
+    return {"slew_time_s": settle, "planned_time_s": float(planned_time_s),
+            "final_error_deg": float(err[-1]), "overshoot_deg": overshoot}
