@@ -380,8 +380,9 @@ class DctConfig:
                                          "null = control.depth_m.", unit="m", gt=0, le=1e6)
     max_rate_deg_s: float = opt(90.0, "Joint rate limit of the DCT law.", unit="deg/s", gt=0,
                                 le=5000)
-    converged_deg: float = opt(0.05, "Converged when the Gauss-Newton estimate of the remaining "
-                                     "rotation is below this.", unit="deg", gt=0, le=10)
+    converged_deg: float = opt(0.1, "Converged when the Gauss-Newton estimate of the remaining "
+                                    "rotation is below this (the servos' pulse quantum is "
+                                    "0.05 deg per joint).", unit="deg", gt=0, le=10)
 
 
 @dataclass(frozen=True)
