@@ -231,3 +231,19 @@ def test_centre_report_and_pixel_error():
     assert centre_report([np.nan])["centre_error_px_rms"] is None
     xy = CAM.undistort_points(np.array([[CAM.cx + 30.0, CAM.cy - 40.0]]))
     assert centre_error_px(CAM, xy)[0] == pytest.approx(50.0, abs=1e-6)
+
+
+def test_controller_for_each_mode():
+    from gimbal_vbac.modes import MODES, DctController, SlewController, controller_for
+
+    assert MODES == ("hold", "centre", "slew", "dct")
+    assert controller_for(CFG, CAM) is None                       # sim.yaml: mode hold
+    assert isinstance(controller_for(CFG, CAM, "centre"), CentreController)
+    assert isinstance(controller_for(CFG, CAM, "slew"), SlewController)
+    assert isinstance(controller_for(CFG, CAM, "dct"), DctController)
+    with pytest.raises(ValueError, match="mode: expected one of hold, centre, slew, dct"):
+        controller_for(CFG, CAM, "orbit")
+    # point_px from the config is undistorted through the camera
+    cfg = replace_in(CFG, "modes.centre.point_px", (CAM.cx + 100.0, CAM.cy))
+    ctl = controller_for(cfg, CAM, "centre")
+    assert CAM.project(ctl.point[None])[0] == pytest.approx([CAM.cx + 100.0, CAM.cy], abs=1e-6)

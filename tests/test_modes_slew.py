@@ -159,7 +159,7 @@ def test_bad_view_names(name):
 
 
 def test_good_view_names():
-    for n in ("door", "A-1", "wall_2", "x" * 64):
+    for n in ("door", "A-1", "wall_2", "v1.2", "x" * 64):
         assert validate_name(n) == n
 
 

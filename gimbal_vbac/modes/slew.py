@@ -57,7 +57,7 @@ from ..camera_model import CameraModel
 from ..config import Config, SlewConfig
 from ..control import ControlOutput
 from ..ibvs import damped_pinv, interaction_matrix
-from ..kinematics import rotation_angle, so3_exp, so3_log
+from ..kinematics import rotation_angle, so3_log
 from ..vision import homography_transform
 from ._common import Wrist, hold_output, make_output
 from .views import MatchError, SavedView, ViewMatch, match_view
@@ -134,13 +134,32 @@ class GeodesicPlan:
     theta: np.ndarray
     H_goal: Optional[np.ndarray] = None
 
+    def __post_init__(self) -> None:
+        # Per-frame exp(rho theta) by Rodrigues on the fixed axis: I + sin(a) K + (1 - cos a) K^2
+        # with K = [axis]x precomputed (so3_exp validates and allocates ~20 arrays a call).
+        theta = np.asarray(self.theta, float).reshape(3)
+        phi = float(np.linalg.norm(theta))
+        K = np.zeros((3, 3))
+        if phi > 0.0:
+            n = theta / phi
+            K = np.array([[0.0, -n[2], n[1]], [n[2], 0.0, -n[0]], [-n[1], n[0], 0.0]])
+        object.__setattr__(self, "theta", theta)
+        object.__setattr__(self, "_phi", phi)
+        object.__setattr__(self, "_K", K)
+        object.__setattr__(self, "_K2", K @ K)
+        object.__setattr__(self, "_R_end_T", self._exp(1.0))      # exp(theta) = R^T
+
+    def _exp(self, rho: float) -> np.ndarray:
+        a = rho * self._phi
+        return np.eye(3) + math.sin(a) * self._K + (1.0 - math.cos(a)) * self._K2
+
     @property
     def end_s(self) -> float:
         return self.t0_s + self.duration_s
 
     @property
     def angle_rad(self) -> float:
-        return float(np.linalg.norm(self.theta))
+        return self._phi
 
     def progress(self, t_s: float) -> tuple[float, float]:
         """(rho, rho_dot) at t_s: 0 -> 1 over the (re-)plan."""
@@ -150,7 +169,7 @@ class GeodesicPlan:
 
     def rotation(self, t_s: float) -> np.ndarray:
         """c_start R c(t) (3, 3)."""
-        return so3_exp(self.progress(t_s)[0] * self.theta)
+        return self._exp(self.progress(t_s)[0])
 
     def omega(self, t_s: float) -> np.ndarray:
         """Planned camera angular velocity (rad/s) in the camera frame c(t) (= theta rho_dot:
@@ -161,7 +180,7 @@ class GeodesicPlan:
         """Planned features s*(t) and their rates s*_dot(t), (N, 2) each, of features at
         normalized x_start (N, 2) in the start view."""
         rho, rho_dot = self.progress(t_s)
-        P = so3_exp(rho * self.theta)
+        P = self._exp(rho)
         xh = np.empty((x_start.shape[0], 3))
         xh[:, :2] = x_start
         xh[:, 2] = 1.0
@@ -174,7 +193,7 @@ class GeodesicPlan:
         sd[:, 0] = x * y * w[0] - (1.0 + x * x) * w[1] + y * w[2]
         sd[:, 1] = (1.0 + y * y) * w[0] - x * y * w[1] - x * w[2]
         if self.H_goal is not None:
-            Xg = xh @ so3_exp(self.theta)        # pi(R x): end of the pure rotation
+            Xg = xh @ self._R_end_T              # pi(R x): end of the pure rotation
             d = homography_transform(self.H_goal, x_start) - Xg[:, :2] / Xg[:, 2:3]
             s += rho * d
             sd += rho_dot * d

@@ -8,7 +8,7 @@ that explains them).
 Storage: one file ``NAME.npz`` per view in ``modes.views.directory`` (numpy .npz, loaded with
 ``allow_pickle=False``), written to a temporary file in the same directory, flushed, fsynced
 and renamed over the old one, so a crash leaves either the old view or the new one. Names
-are 1-64 characters of ``A-Z a-z 0-9 _ -``, starting with a letter or digit (no path
+are 1-64 characters of ``A-Z a-z 0-9 _ . -``, starting with a letter or digit (no path
 separators, no hidden files). Reading checks every field; a bad file raises ViewError with
 one line naming the file and the field.
 
@@ -54,7 +54,7 @@ __all__ = ["SavedView", "ViewStore", "ViewError", "MatchError", "ViewMatch", "ma
 
 FORMAT_VERSION = 1
 SUFFIX = ".npz"
-_NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,63}")
+_NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
 
 # ORB: patch (and border) of 19 px instead of OpenCV's 31. At 320x240 a 31 px border costs a
 # fifth of the width, and a slew of 40 deg keeps only a third of the view in common.
@@ -84,7 +84,7 @@ class MatchError(RuntimeError):
 def validate_name(name: str) -> str:
     """Return ``name`` if it is a valid view name, else raise ViewError."""
     if not isinstance(name, str) or not _NAME_RE.fullmatch(name):
-        raise ViewError(f"view name: expected 1-64 characters of A-Z a-z 0-9 _ - starting with a "
+        raise ViewError(f"view name: expected 1-64 characters of A-Z a-z 0-9 _ . - starting with a "
                         f"letter or digit, got {name!r}")
     return name
 
