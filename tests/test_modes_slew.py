@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from gimbal_vbac.camera_model import load_calibration
-from gimbal_vbac.config import SIM_CONFIG, load_config, replace_in
+from gimbal_vbac.config import SIM_CONFIG, load_config
 from gimbal_vbac.kinematics import rotation_angle, so3_exp
-from gimbal_vbac.modes.slew import (QUINTIC_PEAK_ACCEL, QUINTIC_PEAK_RATE, GeodesicPlan,
+from gimbal_vbac.modes.slew import (QUINTIC_PEAK_ACCEL, QUINTIC_PEAK_RATE,
                                     SlewController, planned_inside, plan_geodesic, quintic,
                                     quintic_duration, replan, slew_report)
 from gimbal_vbac.modes.views import (MatchError, ViewError, ViewStore, make_view, match_view,
