@@ -38,7 +38,7 @@ tracker:
   redetect_below: 40
 
 control:
-  law: proportional
+  law: feedforward                 # ours; 'proportional' is the thesis's law, 'pid' a hobby tracker
   interaction: mean
   gain: {lambda0: 6.0, lambda_inf: 3.0, slope: 40.0}
   depth_m: 2.0

@@ -115,6 +115,7 @@ class Controller:
         self.frame_hook = frame_hook
         self.stats = RunStats()
         self.state = State.IDLE
+        self.state_log: list[tuple[float, str, str]] = []   # (controller time, state, why)
         self.message = ""
         self._cal = servo_arrays(cfg.servos)
         self._home = np.radians(cfg.kinematics.home_deg)
@@ -416,7 +417,9 @@ class Controller:
         s = self.state
         det = self.cfg.detector
         if s is State.ACQUIRE:
-            if res.n >= det.min_acquire:
+            # Lock only when the servos can act on it (a reference taken while the link is
+            # still coming up would be a view we cannot hold).
+            if res.n >= det.min_acquire and self._link_ready:
                 try:
                     res = self.tracker.lock()
                 except LockError as exc:
@@ -523,6 +526,7 @@ class Controller:
         if state is not self.state:
             log.info("%s -> %s (%s)", self.state.value, state.value, why)
             self.state = state
+            self.state_log.append((self.clock.now(), state.value, why))
         self.message = why
 
     def _publish_snapshot(self, frame: Optional[Frame], res: Optional[TrackResult], *,

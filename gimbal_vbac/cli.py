@@ -40,8 +40,15 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return run_demo(args)
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """Bad flags give one line naming the flag and what was expected, and exit 2."""
+
+    def error(self, message: str):
+        self.exit(EXIT_USAGE, f"{self.prog}: {message.replace('argument ', '', 1)}\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = OneLineParser(
         prog="gimbal-vbac",
         description="Vision-based attitude control for a 3-servo camera gimbal.")
     parser.add_argument("--version", action="version", version=f"gimbal-vbac {__version__}")

@@ -243,7 +243,7 @@ class ControlConfig:
 
     auto_lock: bool = opt(True, "Lock on the view by itself at start and after homing "
                                 "(ACQUIRE); false waits for a Hold command in IDLE.")
-    law: str = opt("proportional", "Control law: the thesis's proportional IBVS, ours with "
+    law: str = opt("feedforward", "Control law: the thesis's proportional IBVS, ours with "
                                    "disturbance feed-forward, or a pan/tilt PID baseline.",
                    choices=("proportional", "feedforward", "pid"))
     interaction: str = opt("mean", "Where the interaction matrix is evaluated.",

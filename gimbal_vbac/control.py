@@ -233,6 +233,7 @@ class ControlCore:
         self._ff_accel = np.zeros(3)    # its derivative, rad/s^2
         self._qstar_filt = self.q_cmd.copy()
         self._qstar_hist: deque[tuple[float, np.ndarray]] = deque()
+        self._qstar_var: np.ndarray | None = None        # q* measurement noise, rad^2
         self._pid_int = np.zeros(2)
         self._pid_prev: np.ndarray | None = None
 
@@ -327,6 +328,22 @@ class ControlCore:
         order = 2 if n >= 5 else 1
         A = np.vander(tau, order + 1, increasing=True)        # columns 1, tau, tau^2
         coef, *_ = np.linalg.lstsq(A, Q, rcond=None)
+        # Shrink the derivatives by their significance: at rest they are pure measurement
+        # noise, and extrapolating noise over the ~55 ms horizon is what makes cheap servos
+        # jitter. A derivative b with standard error se is scaled by b^2 / (b^2 + 4 se^2):
+        # ~1 while the hand moves, ~0 when it holds still. The noise variance comes from the
+        # fit residuals, smoothed over frames (a 5-sample window alone is too few).
+        dof = n - (order + 1)
+        if dof > 0:
+            resid = Q - A @ coef
+            var = np.sum(resid * resid, axis=0) / dof
+            self._qstar_var = var if self._qstar_var is None else 0.9 * self._qstar_var + 0.1 * var
+        if self._qstar_var is not None:
+            cov_diag = np.diag(np.linalg.inv(A.T @ A))         # per unit noise variance
+            for i in range(1, order + 1):
+                se2 = cov_diag[i] * self._qstar_var
+                b2 = coef[i] * coef[i]
+                coef[i] = coef[i] * b2 / (b2 + 4.0 * se2 + 1e-30)
         self._qstar_filt = coef[0]
         self._ff_rate = coef[1].copy()
         # (A cubic was tried: its extrapolation over the ~55 ms horizon amplifies the servo

@@ -138,7 +138,6 @@ async def simulate(cfg: Config, *, faults=None, record_dir: str | None = None,
     except CalibrationError as exc:
         raise UsageError(str(exc)) from None
     truth = PointingErrorLog()
-    states: list[tuple[float, str]] = []
     recorder = Recorder(state_names=STATE_NAMES)
 
     if cfg.sim.realtime:
@@ -175,8 +174,6 @@ async def simulate(cfg: Config, *, faults=None, record_dir: str | None = None,
             truth.append(t_exp, R_wc)
             from .kinematics import rotation_angle
             rec["true_error_deg"] = math.degrees(rotation_angle(R_wc @ truth.R_ref.T))
-        if not states or states[-1][1] != controller.state.value:
-            states.append((t_exp, controller.state.value))
 
     controller = Controller(cfg, source, link, clock, camera=camera, recorder=recorder,
                             frame_hook=frame_hook, config_path=config_path)
@@ -224,6 +221,7 @@ async def simulate(cfg: Config, *, faults=None, record_dir: str | None = None,
     if record_dir:
         write_run(record_dir, recorder, {"config": config_to_dict(cfg), "report": report})
     err = truth.errors()
+    states = [(t, st) for t, st, _ in controller.state_log]
     res = SimResult(report, err["t_s"], err["error_deg"], states, controller)
     res.wall_s = wall
     return res

@@ -381,8 +381,11 @@ class VirtualCamera:
         return self.world.camera.width, self.world.camera.height
 
     def unplug(self) -> None:
-        """Simulate a vanished device from now on (see the class docstring)."""
+        """Simulate a vanished device from now on (see the class docstring); the frames it
+        had exposed but not delivered are lost with it."""
         self.unplugged = True
+        self.stats.dropped += len(self._pending)
+        self._pending.clear()
 
     def replug(self) -> None:
         self.unplugged = False
@@ -396,8 +399,11 @@ class VirtualCamera:
         return index / self.fps + self.latency_s
 
     def next_capture_time(self) -> float:
-        """t_capture_s of the next frame not yet returned (s)."""
-        return self.capture_time(max(self._last_index + 1, 0))
+        """t_capture_s of the next frame that can still be delivered (s): the oldest exposed
+        one waiting, else the next exposure (after an unplug the frames between are gone)."""
+        if self._pending:
+            return self._pending[0].t_capture_s
+        return self.capture_time(max(self._last_index + 1, self._next_index, 0))
 
     def advance(self, t_now_s: float, joint_state: JointState) -> Optional[Frame]:
         while self.exposure_time(self._next_index) <= t_now_s + _EPS_T:

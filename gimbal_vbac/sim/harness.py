@@ -193,10 +193,16 @@ class VirtualSimSource:
         self.pty.close()
 
     async def aread(self, timeout_s: float) -> Optional[Frame]:
-        await self._drain()
+        await self._settle()
         t_now = self.clock.now()
-        t_next = self.camera.next_capture_time()
-        t_target = t_next if t_next - t_now <= timeout_s + 1e-12 else t_now + timeout_s
+        if self.camera.unplugged:
+            # no frames: time still passes, a frame period per read (the firmware's failsafe
+            # and the link's timers run on), until the replug brings frames back
+            t_target = t_now + 1.0 / self.camera.fps
+        else:
+            # after a gap the next frame's stamp may lie in the past: never go back in time
+            t_next = max(self.camera.next_capture_time(), t_now)
+            t_target = t_next if t_next - t_now <= timeout_s + 1e-12 else t_now + timeout_s
         await self._run_timers_until(t_target)
         self._advance_world(t_target)
         self.clock.set(t_target)
@@ -218,9 +224,7 @@ class VirtualSimSource:
             self._advance_world(d)
             self.clock.set(d)
             self._apply_faults(d)
-            for _ in range(3):            # let the woken task run and write
-                await asyncio.sleep(0)
-            await self._drain()
+            await self._settle()
         raise RuntimeError("simulation harness: timer storm (more than 10000 deadlines per frame)")
 
     def _advance_world(self, t: float) -> None:
@@ -263,6 +267,21 @@ class VirtualSimSource:
         reply = self.fw.receive(data)
         self.pty.write(reply)
         self._tx_bytes += len(reply)
+
+    async def _settle(self) -> None:
+        """Let the host's coroutines run until no byte moves: a request sent at this virtual
+        instant is answered, and its follow-ups sent, before time goes on (determinism)."""
+        last = None
+        for _ in range(200):
+            for _ in range(3):
+                await asyncio.sleep(0)
+            await self._drain()
+            st = self.link.stats() if self.link is not None else None
+            now = (st.bytes_sent, st.bytes_received) if st is not None else None
+            if now == last:
+                return
+            last = now
+        raise RuntimeError("simulation harness: the link kept talking for 200 rounds at one instant")
 
     async def _drain(self) -> None:
         """Wait (wall clock) until the firmware has read every byte the host has written and
