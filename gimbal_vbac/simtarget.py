@@ -214,7 +214,7 @@ class SimulatedFirmware:
             if self.failsafe_action == P.FailsafeAction.HOME:
                 self._set_targets([c.centre_ticks for c in self.calibrations])
             else:
-                self._set_targets(self._pulses)
+                self._set_targets(self._held_targets())
                 if self.failsafe_action == P.FailsafeAction.RELEASE:
                     self.enabled = False
 
@@ -232,6 +232,11 @@ class SimulatedFirmware:
                 step = min(step, self._max_step)
             d = self._targets[i] - self._pulses[i]
             self._pulses[i] += _clamp(d, -step, step)
+
+    def _held_targets(self) -> list[int]:
+        """Targets that hold the servos where they are: the commanded pulses, clamped into the
+        calibration range (a pulse may lie outside it after SET_CALIBRATION, PROTOCOL.md §8)."""
+        return [_clamp(p, c.min_ticks, c.max_ticks) for p, c in zip(self._pulses, self.calibrations)]
 
     def _set_targets(self, targets) -> None:
         """Targets from anything but SET_TARGETS: no at-limit, no max_step, no rate."""
@@ -317,7 +322,7 @@ class SimulatedFirmware:
             if self.failsafe:
                 return nak(NakCode.STATE)
             self.enabled = True
-            self._set_targets(self._pulses)
+            self._set_targets(self._held_targets())
             return ack()
         if isinstance(msg, P.Disable):
             self.enabled = False
@@ -332,7 +337,8 @@ class SimulatedFirmware:
                 return nak(NakCode.VALUE)
             i, cal = msg.servo, msg.calibration
             self.calibrations[i] = cal
-            self._pulses[i] = _clamp(self._pulses[i], cal.min_ticks, cal.max_ticks)
+            # Only the target is clamped: the commanded pulse moves into the new range
+            # through the slew limiter (never a jump, PROTOCOL.md §4).
             clamped = _clamp(self._targets[i], cal.min_ticks, cal.max_ticks)
             if clamped != self._targets[i]:
                 self._targets[i] = clamped
@@ -353,7 +359,7 @@ class SimulatedFirmware:
         if isinstance(msg, P.ClearFailsafe):
             self.failsafe = False
             self._active_action = None
-            self._set_targets(self._pulses)
+            self._set_targets(self._held_targets())
             return ack()
         if isinstance(msg, P.SetFailsafe):
             if not _valid_failsafe(msg.timeout_ms, msg.action):

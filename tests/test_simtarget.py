@@ -378,11 +378,19 @@ def test_vector_calibration_validation():
     assert hellos[1].calibrations[0] == P.ServoCalibration(500, 5200, 2999, 1, 1)
     assert hellos[1].calibrations[2] == P.ServoCalibration(3200, 4000, 3500, -1, 12000)
     (t, s), = statuses("set_calibration_validation")
-    assert s.pulses_ticks == (3000, 3000, 3200)                # re-clamped into 3200..4000
+    assert s.pulses_ticks == (3000, 3000, 3000)                # disabled: no move, no jump
     assert (hellos[2].timeout_ms, hellos[2].action) == (60000, P.FailsafeAction.HOME)
     st2 = dict(statuses("set_calibration_reclamps_while_enabled"))
-    assert st2[102].pulses_ticks[1] == 3800 and st2[102].at_limit == (False, True, False)
-    assert st2[160].pulses_ticks[1] == 3800 - 3 * (1000 * 20 // 1000)
+    # only the target is clamped: the pulse slews into the new range (60 ticks per period)
+    assert st2[102].pulses_ticks[1] == 4000 and st2[102].at_limit == (False, True, False)
+    assert st2[125].pulses_ticks[1] == 3940
+    assert st2[185].pulses_ticks[1] == 3800
+    assert st2[245].pulses_ticks[1] == 3800 - 3 * (1000 * 20 // 1000)
+    st3 = dict(statuses("set_calibration_disabled_then_enable_slews_in"))
+    assert st3[100].pulses_ticks[0] == 2000 and not st3[100].enabled
+    assert st3[102].pulses_ticks[0] == 2000 and st3[102].enabled   # ENABLE: no jump to 2400
+    assert st3[125].pulses_ticks[0] == 2060
+    assert st3[245].pulses_ticks[0] == 2400
 
 
 def test_vector_save_calibration_survives_reset():

@@ -315,7 +315,7 @@ def scripts() -> list[dict]:
     s.send(11, raw(P.SetCalibration.TYPE, SetCalibration(0, cal()).to_payload() + b"\x00"))
     s.send(12, SetCalibration(0, cal(min_t=500, max_t=5200, centre=2999, speed=1)))
     s.send(13, SetCalibration(2, cal(min_t=3200, max_t=4000, centre=3500, direction=-1)))
-    s.send(14, Hello(1), GetStatus())                         # servo 2 pulse re-clamped to 3200
+    s.send(14, Hello(1), GetStatus())                         # disabled: pulse kept at 3000
     s.send(15, SetFailsafe(19, HOLD), SetFailsafe(60001, HOLD), SetFailsafe(250, 3),
            raw(P.SetFailsafe.TYPE, b"\xfa\x00"))
     s.send(16, SetFailsafe(20, RELEASE), SetFailsafe(60000, HOME), Hello(1))
@@ -324,10 +324,21 @@ def scripts() -> list[dict]:
     s = Script("set_calibration_reclamps_while_enabled")
     s.send(0, Hello(1), Enable(), SetTargets((0, 1000, 0)))
     s.send(100, GetStatus())                                  # servo 1 at 4000
-    s.send(101, SetCalibration(1, cal(max_t=3800)))           # pulse and target clamped
-    s.send(102, GetStatus())
-    s.send(103, SetCalibration(1, cal(speed=1000)), SetTargets((0, -1000, 0)))
-    s.send(160, GetStatus())                                  # 20 ticks per period
+    s.send(101, SetCalibration(1, cal(max_t=3800, speed=3000)))  # only the target is clamped
+    s.send(102, GetStatus())                                  # pulse still 4000: no jump
+    s.send(125, GetStatus())                                  # one slew step of 60: 3940
+    s.send(185, GetStatus())                                  # 3880, 3820, 3800: in range
+    s.send(186, SetCalibration(1, cal(speed=1000)), SetTargets((0, -1000, 0)))
+    s.send(245, GetStatus())                                  # 20 ticks per period
+    out.append(s)
+
+    s = Script("set_calibration_disabled_then_enable_slews_in")
+    s.send(0, Hello(1), Enable(), SetTargets((-1000, 0, 0)))
+    s.send(100, Disable(), GetStatus())                       # servo 0 at 2000, disabled
+    s.send(101, SetCalibration(0, cal(min_t=2400, speed=3000)))
+    s.send(102, Enable(), GetStatus())                        # target 2400, pulse still 2000
+    s.send(125, GetStatus())                                  # 2060: slew-limited
+    s.send(245, GetStatus())                                  # 2400 reached
     out.append(s)
 
     s = Script("save_calibration_then_reset")

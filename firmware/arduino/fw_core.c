@@ -257,10 +257,14 @@ static void set_targets_plain(fw_core_t *c, const uint16_t target[FW_SERVO_COUNT
     c->has_setpoint = 0;
 }
 
+/* Hold where the servos are: the commanded pulses, clamped into the calibration range (a
+ * pulse may lie outside it after SET_CALIBRATION; it then slews in, §8). */
 static void targets_hold(fw_core_t *c)
 {
     uint16_t t[FW_SERVO_COUNT];
-    memcpy(t, c->pulse, sizeof t); /* copy: set_targets_plain must not alias */
+    for (uint8_t i = 0; i < FW_SERVO_COUNT; ++i) {
+        t[i] = clamp_pulse(&c->cal[i], c->pulse[i]);
+    }
     set_targets_plain(c, t);
 }
 
@@ -487,8 +491,8 @@ static uint8_t handle_set_calibration(fw_core_t *c, const uint8_t *p)
     cal->centre_pulse = centre;
     cal->direction = dir;
     cal->max_speed = speed;
-    /* §4: re-clamp the commanded pulse and the target into the new range */
-    c->pulse[servo] = clamp_pulse(cal, c->pulse[servo]);
+    /* §4: clamp only the target; the commanded pulse moves into the new range through the
+     * slew limiter in period_update (never a jump) */
     uint16_t t = clamp_pulse(cal, c->target[servo]);
     if (t != c->target[servo]) {
         c->target[servo] = t;

@@ -93,7 +93,6 @@ typedef struct {
     int bad_reply;
     uint16_t last_pulse[FW_SERVO_COUNT];
     int have_last;
-    int allow_jump; /* an accepted SET_CALIBRATION re-clamps the pulse (specified jump) */
     fw_core_t *core;
     long violations;
 } sim_t;
@@ -153,21 +152,22 @@ static void pulses(void *ctx, const uint16_t p[FW_SERVO_COUNT])
     (void)ctx;
     for (unsigned i = 0; i < FW_SERVO_COUNT; ++i) {
         const fw_cal_t *cal = &sim.core->cal[i];
-        if (p[i] < cal->min_pulse || p[i] > cal->max_pulse) {
-            fail("pulse outside the calibration range", cur_seg);
+        /* a pulse may lie outside the range after SET_CALIBRATION, but only on its way in */
+        if (sim.have_last && ((p[i] < cal->min_pulse && p[i] < sim.last_pulse[i]) ||
+                              (p[i] > cal->max_pulse && p[i] > sim.last_pulse[i]))) {
+            fail("pulse moved away from the calibration range", cur_seg);
         }
         uint32_t step = (uint32_t)cal->max_speed * FW_PERIOD_MS / 1000u;
         if (step < 1) {
             step = 1;
         }
         uint32_t d = p[i] > sim.last_pulse[i] ? p[i] - sim.last_pulse[i] : sim.last_pulse[i] - p[i];
-        if (sim.have_last && !sim.allow_jump && d > step) {
+        if (sim.have_last && d > step) {
             fail("pulse moved more than one slew step in a period", cur_seg);
         }
         sim.last_pulse[i] = p[i];
     }
     sim.have_last = 1;
-    sim.allow_jump = 0;
 }
 
 static const fw_hal_t hal = {NULL, eeprom_read, eeprom_write, NULL, pulses, tx};
@@ -381,9 +381,6 @@ int main(int argc, char **argv)
             snap(&before);
             sim.out_len = 0;
             sim.bad_reply = 0;
-            if (ok && body[0] == FW_MSG_SET_CALIBRATION) {
-                sim.allow_jump = 1;
-            }
             fw_rx(&core, &b, 1);
             snap(&after);
             if (!ok && ref_len > 0 && !ref_discard) {
