@@ -79,7 +79,9 @@ class RunStats:
     link_faults: int = 0
     t_first_frame: Optional[float] = None
     t_last_frame: Optional[float] = None
-    latencies_ms: list[float] = field(default_factory=list)
+    # capture -> write latencies of the last 10 min at 45 fps (bounded: a list grew
+    # ~1 kB/s, ~95 MB a day on the board)
+    latencies_ms: deque = field(default_factory=lambda: deque(maxlen=27000))
 
     def loop_hz(self) -> float:
         if self.frames < 2 or self.t_first_frame is None or self.t_last_frame is None:
