@@ -64,7 +64,8 @@ serial:
   handshake_timeout_s: 2.0
   heartbeat_interval_s: 0.1
   status_interval_s: 0.5
-  host_timeout_ms: 250
+  hold_ms: 250                     # silence -> failsafe: hold position, flag latched
+  release_ms: 3000                 # silence -> failsafe_action (hold / home / release)
   failsafe_action: hold
 
 telemetry:

@@ -457,9 +457,14 @@ class SerialConfig:
     heartbeat_interval_s: float = opt(0.1, "PING period when no setpoints are streamed.", unit="s",
                                       gt=0, le=10)
     status_interval_s: float = opt(0.5, "GET_STATUS poll period.", unit="s", gt=0, le=60)
-    host_timeout_ms: int = opt(250, "Host silence after which the firmware enters failsafe.",
-                               unit="ms", ge=20, le=60000)
-    failsafe_action: str = opt("hold", "What the firmware does in failsafe.",
+    hold_ms: int = opt(250, "Host silence after which the firmware enters failsafe: it holds "
+                            "position and latches the failsafe flag (stage 1).",
+                       unit="ms", ge=20, le=60000)
+    release_ms: int = opt(3000, "Host silence after which the firmware applies failsafe_action "
+                                "(stage 2); at least hold_ms.", unit="ms", ge=20, le=60000)
+    failsafe_action: str = opt("hold", "What the firmware does after release_ms of silence: "
+                                       "'hold' stays, 'home' moves slowly (quarter speed) to "
+                                       "the centre pulses, 'release' stops the pulses.",
                                choices=("hold", "home", "release"))
     reconnect_backoff_min_s: float = opt(0.5, "First wait before reopening a vanished port.",
                                          unit="s", gt=0, le=60)
@@ -779,11 +784,15 @@ def _cross_checks(cfg: Config) -> list[tuple[str, str]]:
     if cfg.serial.baud == 1200:
         out.append(("serial.baud", "expected any rate but 1200 (1200 baud resets the ATmega32U4 "
                                    "into its bootloader), got 1200"))
-    if cfg.serial.heartbeat_interval_s * 1000.0 >= cfg.serial.host_timeout_ms:
+    if cfg.serial.heartbeat_interval_s * 1000.0 >= cfg.serial.hold_ms:
         out.append(("serial.heartbeat_interval_s",
-                    f"expected a period shorter than serial.host_timeout_ms "
-                    f"({cfg.serial.host_timeout_ms} ms), or an idle host trips the firmware "
+                    f"expected a period shorter than serial.hold_ms "
+                    f"({cfg.serial.hold_ms} ms), or an idle host trips the firmware "
                     f"failsafe, got {cfg.serial.heartbeat_interval_s:g} s"))
+    if cfg.serial.release_ms < cfg.serial.hold_ms:
+        out.append(("serial.release_ms", f"expected a value >= serial.hold_ms "
+                                         f"({cfg.serial.hold_ms} ms), got "
+                                         f"{cfg.serial.release_ms} ms"))
     if cfg.serial.reconnect_backoff_max_s < cfg.serial.reconnect_backoff_min_s:
         out.append(("serial.reconnect_backoff_max_s", "expected a value >= reconnect_backoff_min_s"))
     if cfg.camera.reopen_backoff_max_s < cfg.camera.reopen_backoff_min_s:

@@ -504,11 +504,13 @@ class SerialLink:
                  reply_timeout_s: float = REPLY_TIMEOUT_S, clock: Optional[Clock] = None):
         if len(servos) != P.SERVO_COUNT:
             raise ValueError(f"expected {P.SERVO_COUNT} servo configs, got {len(servos)}")
-        if serial.heartbeat_interval_s * 1000.0 >= serial.host_timeout_ms:
+        if serial.heartbeat_interval_s * 1000.0 >= serial.hold_ms:
             # An idle host would trip the firmware's failsafe between two heartbeats.
             raise ValueError(f"serial.heartbeat_interval_s ({serial.heartbeat_interval_s:g} s) "
-                             f"must be shorter than serial.host_timeout_ms "
-                             f"({serial.host_timeout_ms} ms)")
+                             f"must be shorter than serial.hold_ms ({serial.hold_ms} ms)")
+        if serial.release_ms < serial.hold_ms:
+            raise ValueError(f"serial.release_ms ({serial.release_ms} ms) must be at least "
+                             f"serial.hold_ms ({serial.hold_ms} ms)")
         self.cfg = serial
         self.servos = tuple(servos)
         # Heartbeats, status polls, the silence check and reconnect back-off run on this clock
@@ -831,7 +833,8 @@ class SerialLink:
 
     async def _setup(self, conn: _Connection, hello: P.HelloReply) -> None:
         action = P.FailsafeAction.BY_NAME[self.cfg.failsafe_action]
-        await self._command(P.SetFailsafe(self.cfg.host_timeout_ms, action), conn)
+        # Both failsafe stages (PROTOCOL.md §5), pushed at every connect.
+        await self._command(P.SetFailsafe(self.cfg.hold_ms, self.cfg.release_ms, action), conn)
         mismatches = []
         for i, (s, fw_cal) in enumerate(zip(self.servos, hello.calibrations)):
             want = calibration_from_config(s)

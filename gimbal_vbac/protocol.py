@@ -1,4 +1,4 @@
-"""Serial protocol v1 between host and gimbal firmware (pure: no I/O, no clocks, no globals).
+"""Serial protocol v2 between host and gimbal firmware (pure: no I/O, no clocks, no globals).
 
 Normative spec: firmware/arduino/PROTOCOL.md. Three layers, as in bellows/zigpy:
 
@@ -11,7 +11,7 @@ Normative spec: firmware/arduino/PROTOCOL.md. Three layers, as in bellows/zigpy:
 
 Every parse failure raises :class:`ProtocolError` (a ValueError) with a one-line message that
 names what was expected and what arrived, e.g. ``bad CRC: expected 0x1234, got 0xabcd`` or
-``HELLO_REPLY: payload length 12, expected 36``.
+``HELLO_REPLY: payload length 12, expected 38``.
 
 Units follow the spec: pulses and offsets in ticks of 0.5 us, speeds in ticks/s, times in ms.
 """
@@ -31,17 +31,17 @@ __all__ = [
     "Message", "Hello", "SetTargets", "Enable", "Disable", "Home", "SetCalibration",
     "SaveCalibration", "GetStatus", "Ping", "ClearFailsafe", "SetFailsafe", "Ack", "HelloReply",
     "Status", "Pong", "Nak", "ServoCalibration", "STATUS_ENABLED", "STATUS_FAILSAFE",
-    "STATUS_AT_LIMIT_SHIFT", "STATUS_CAL_EEPROM", "HELLO_ENABLED", "HELLO_FAILSAFE",
+    "STATUS_AT_LIMIT_SHIFT", "STATUS_CAL_EEPROM", "STATUS_FAILSAFE_ACTION", "HELLO_ENABLED", "HELLO_FAILSAFE",
     "HELLO_CAL_EEPROM",
 ]
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2               # v2: two-stage failsafe (SET_FAILSAFE, HELLO_REPLY)
 TICKS_PER_US = 2                  # Timer1 at 16 MHz / 8: one tick is 0.5 us (PROTOCOL.md §3)
 SERVO_COUNT = 3
 MIN_BODY = 4                      # type + seq + crc16 (PROTOCOL.md §1)
-MAX_BODY = 40                     # keeps frames small: a full USB endpoint blocks the 32U4
-MAX_PAYLOAD = MAX_BODY - MIN_BODY
-MAX_ENCODED = MAX_BODY + 1        # COBS adds one code byte per 254 bytes; bodies are <= 40
+MAX_BODY = 44                     # small frames: encoded + delimiter (46) fit one 64-byte
+MAX_PAYLOAD = MAX_BODY - MIN_BODY # USB endpoint of the 32U4 (a full one blocks USB_Send)
+MAX_ENCODED = MAX_BODY + 1        # COBS adds one code byte per 254 bytes; bodies are <= 44
 MAX_PING_DATA = 8
 
 # STATUS flags (PROTOCOL.md §4)
@@ -49,6 +49,7 @@ STATUS_ENABLED = 0x01
 STATUS_FAILSAFE = 0x02
 STATUS_AT_LIMIT_SHIFT = 2         # bits 2..4: servo 0..2 at limit
 STATUS_CAL_EEPROM = 0x20
+STATUS_FAILSAFE_ACTION = 0x40     # release_ms of silence passed: the failsafe action applied
 # HELLO_REPLY flags
 HELLO_ENABLED = 0x01
 HELLO_FAILSAFE = 0x02
@@ -537,21 +538,23 @@ class ClearFailsafe(Message):
 class SetFailsafe(Message):
     TYPE: ClassVar[int] = 0x0B
     NAME: ClassVar[str] = "SET_FAILSAFE"
-    LENGTH: ClassVar[int | None] = 3
-    timeout_ms: int = 250
+    LENGTH: ClassVar[int | None] = 5
+    hold_ms: int = 250          # silence before the failsafe latches and holds (stage 1)
+    release_ms: int = 3000      # silence before `action` applies (stage 2), >= hold_ms
     action: int = FailsafeAction.HOLD
 
     def __post_init__(self):
-        _check_int("SET_FAILSAFE.timeout_ms", self.timeout_ms, *_U16)
+        _check_int("SET_FAILSAFE.hold_ms", self.hold_ms, *_U16)
+        _check_int("SET_FAILSAFE.release_ms", self.release_ms, *_U16)
         _check_int("SET_FAILSAFE.action", self.action, *_U8)
 
     def to_payload(self) -> bytes:
-        return struct.pack("<HB", self.timeout_ms, self.action)
+        return struct.pack("<HHB", self.hold_ms, self.release_ms, self.action)
 
     @classmethod
     def from_payload(cls, payload: bytes) -> "SetFailsafe":
         cls._check_length(payload)
-        return cls(*struct.unpack("<HB", payload))
+        return cls(*struct.unpack("<HHB", payload))
 
 
 @dataclass(frozen=True)
@@ -577,16 +580,18 @@ class Ack(Message):
 class HelloReply(Message):
     TYPE: ClassVar[int] = 0x81
     NAME: ClassVar[str] = "HELLO_REPLY"
-    LENGTH: ClassVar[int | None] = 36
+    LENGTH: ClassVar[int | None] = 38
     protocol_version: int = PROTOCOL_VERSION
     fw_version: tuple[int, int, int] = (0, 0, 0)
     servo_count: int = SERVO_COUNT
     flags: int = 0
-    timeout_ms: int = 250
+    hold_ms: int = 250
+    release_ms: int = 3000
     action: int = FailsafeAction.HOLD
     calibrations: tuple[ServoCalibration, ...] = (DEFAULT_CALIBRATION,) * 3
 
-    _HEAD: ClassVar[struct.Struct] = struct.Struct("<BBBBBBHB")
+    _HEAD: ClassVar[struct.Struct] = struct.Struct("<BBBBBBHHB")
+    _VERSION_HEAD: ClassVar[struct.Struct] = struct.Struct("<BBBBB")
 
     def __post_init__(self):
         object.__setattr__(self, "fw_version", tuple(self.fw_version))
@@ -615,16 +620,24 @@ class HelloReply(Message):
 
     def to_payload(self) -> bytes:
         return self._HEAD.pack(self.protocol_version, *self.fw_version, self.servo_count,
-                               self.flags, self.timeout_ms, self.action) + \
+                               self.flags, self.hold_ms, self.release_ms, self.action) + \
             b"".join(c.pack() for c in self.calibrations)
 
     @classmethod
     def from_payload(cls, payload: bytes) -> "HelloReply":
+        if len(payload) != cls.LENGTH and len(payload) >= cls._VERSION_HEAD.size and \
+                payload[0] != PROTOCOL_VERSION:
+            # Another protocol version may use another layout: its first five bytes
+            # (version, firmware version, servo count) are fixed, so that the host can report
+            # the mismatch instead of a length error (PROTOCOL.md §4 HELLO). The rest is
+            # left at the defaults.
+            pv, a, b, c, n = cls._VERSION_HEAD.unpack_from(payload)
+            return cls(pv, (a, b, c), n)
         cls._check_length(payload)
-        pv, a, b, c, n, flags, timeout, action = cls._HEAD.unpack_from(payload)
+        pv, a, b, c, n, flags, hold, release, action = cls._HEAD.unpack_from(payload)
         cals = tuple(ServoCalibration.unpack_from(payload, cls._HEAD.size + 9 * i)
                      for i in range(SERVO_COUNT))
-        return cls(pv, (a, b, c), n, flags, timeout, action, cals)
+        return cls(pv, (a, b, c), n, flags, hold, release, action, cals)
 
 
 @dataclass(frozen=True)
@@ -662,6 +675,11 @@ class Status(Message):
     @property
     def calibration_from_eeprom(self) -> bool:
         return bool(self.flags & STATUS_CAL_EEPROM)
+
+    @property
+    def failsafe_action_applied(self) -> bool:
+        """release_ms of silence passed: the failsafe action (home, release) is in force."""
+        return bool(self.flags & STATUS_FAILSAFE_ACTION)
 
     @property
     def pulses_us(self) -> tuple[float, float, float]:

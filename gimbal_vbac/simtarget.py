@@ -38,16 +38,17 @@ from .protocol import NakCode, ServoCalibration
 __all__ = ["SimulatedFirmware", "FirmwareCounters", "SimTargetRunner", "PtySimTarget",
            "EEPROM_SIZE", "FW_VERSION", "PERIOD_MS", "encode_eeprom_record", "add_cli"]
 
-FW_VERSION = (0, 1, 0)          # firmware version the shared vectors pin (PROTOCOL.md §8)
+FW_VERSION = (0, 2, 0)          # firmware version the shared vectors pin (PROTOCOL.md §8)
 PERIOD_MS = 20                  # servo frame: Timer1 overflow every 20 ms (PROTOCOL.md §5)
 RATE_CAP_MS = 60                # setpoint extrapolation stops 60 ms after it arrived (§4)
 EEPROM_SIZE = 1024              # ATmega32U4 EEPROM
 EEPROM_MAGIC = 0x4756           # 'GV' as u16, little-endian on the wire/in EEPROM: 56 47
-EEPROM_RECORD_VERSION = 1
-EEPROM_PAYLOAD_LEN = 3 * 9 + 3  # three calibrations + timeout_ms:u16 + action:u8
+EEPROM_RECORD_VERSION = 2      # v2: hold_ms, release_ms, action (two-stage failsafe)
+EEPROM_PAYLOAD_LEN = 3 * 9 + 5  # three calibrations + hold_ms:u16 release_ms:u16 action:u8
 EEPROM_RECORD_LEN = 3 + EEPROM_PAYLOAD_LEN + 2
-TIMEOUT_MS_RANGE = (20, 60000)
-DEFAULT_TIMEOUT_MS = 250
+TIMEOUT_MS_RANGE = (20, 60000)  # both hold_ms and release_ms; release_ms >= hold_ms
+DEFAULT_HOLD_MS = 250
+DEFAULT_RELEASE_MS = 3000
 U16_MAX = 0xFFFF
 
 
@@ -59,16 +60,18 @@ class FirmwareCounters:
     out_of_order: int = 0
 
 
-def encode_eeprom_record(calibrations: tuple[ServoCalibration, ...], timeout_ms: int,
-                         action: int) -> bytes:
+def encode_eeprom_record(calibrations: tuple[ServoCalibration, ...], hold_ms: int,
+                         release_ms: int, action: int) -> bytes:
     """The SAVE_CALIBRATION record: magic, version, payload, CRC (PROTOCOL.md §4)."""
     head = struct.pack("<HB", EEPROM_MAGIC, EEPROM_RECORD_VERSION)
-    payload = b"".join(c.pack() for c in calibrations) + struct.pack("<HB", timeout_ms, action)
+    payload = b"".join(c.pack() for c in calibrations) + \
+        struct.pack("<HHB", hold_ms, release_ms, action)
     body = head + payload
     return body + struct.pack("<H", P.crc16_ccitt_false(body))
 
 
-def _decode_eeprom_record(image: bytes) -> Optional[tuple[tuple[ServoCalibration, ...], int, int]]:
+def _decode_eeprom_record(image: bytes) -> Optional[tuple[tuple[ServoCalibration, ...], int, int,
+                                                          int]]:
     rec = bytes(image[:EEPROM_RECORD_LEN])
     if len(rec) < EEPROM_RECORD_LEN:
         return None
@@ -79,14 +82,15 @@ def _decode_eeprom_record(image: bytes) -> Optional[tuple[tuple[ServoCalibration
     if crc != P.crc16_ccitt_false(rec[:-2]):
         return None
     cals = tuple(ServoCalibration.unpack_from(rec, 3 + 9 * i) for i in range(3))
-    timeout_ms, action = struct.unpack_from("<HB", rec, 3 + 27)
-    if any(c.problems() for c in cals) or not _valid_failsafe(timeout_ms, action):
+    hold_ms, release_ms, action = struct.unpack_from("<HHB", rec, 3 + 27)
+    if any(c.problems() for c in cals) or not _valid_failsafe(hold_ms, release_ms, action):
         return None
-    return cals, timeout_ms, action
+    return cals, hold_ms, release_ms, action
 
 
-def _valid_failsafe(timeout_ms: int, action: int) -> bool:
-    return TIMEOUT_MS_RANGE[0] <= timeout_ms <= TIMEOUT_MS_RANGE[1] and action in (0, 1, 2)
+def _valid_failsafe(hold_ms: int, release_ms: int, action: int) -> bool:
+    return TIMEOUT_MS_RANGE[0] <= hold_ms <= release_ms <= TIMEOUT_MS_RANGE[1] and \
+        action in (0, 1, 2)
 
 
 def _clamp(x: int, lo: int, hi: int) -> int:
@@ -122,10 +126,11 @@ class SimulatedFirmware:
         rec = _decode_eeprom_record(self.eeprom)
         if rec is None:
             self.calibrations = [P.DEFAULT_CALIBRATION] * 3
-            self.timeout_ms, self.failsafe_action = DEFAULT_TIMEOUT_MS, P.FailsafeAction.HOLD
+            self.hold_ms, self.release_ms = DEFAULT_HOLD_MS, DEFAULT_RELEASE_MS
+            self.failsafe_action = P.FailsafeAction.HOLD
             self.calibration_from_eeprom = False
         else:
-            cals, self.timeout_ms, self.failsafe_action = rec
+            cals, self.hold_ms, self.release_ms, self.failsafe_action = rec
             self.calibrations = list(cals)
             self.calibration_from_eeprom = True
         self._pulses = [c.centre_ticks for c in self.calibrations]
@@ -135,6 +140,7 @@ class SimulatedFirmware:
         self._setpoint: Optional[tuple[tuple[int, ...], tuple[int, ...], int]] = None
         self.enabled = False
         self.failsafe = False
+        # the failsafe action applied at stage 2 (release_ms of silence); None before
         self._active_action: Optional[int] = None
         self._last_seq: Optional[int] = None
         self._version_ok = True
@@ -176,7 +182,8 @@ class SimulatedFirmware:
         """The STATUS message the firmware would send now."""
         flags = (P.STATUS_ENABLED if self.enabled else 0) | \
             (P.STATUS_FAILSAFE if self.failsafe else 0) | \
-            (P.STATUS_CAL_EEPROM if self.calibration_from_eeprom else 0)
+            (P.STATUS_CAL_EEPROM if self.calibration_from_eeprom else 0) | \
+            (P.STATUS_FAILSAFE_ACTION if self._active_action is not None else 0)
         for i, lim in enumerate(self._at_limit):
             if lim:
                 flags |= 1 << (P.STATUS_AT_LIMIT_SHIFT + i)
@@ -189,7 +196,8 @@ class SimulatedFirmware:
             (P.HELLO_FAILSAFE if self.failsafe else 0) | \
             (P.HELLO_CAL_EEPROM if self.calibration_from_eeprom else 0)
         return P.HelloReply(self.protocol_version, self.fw_version, P.SERVO_COUNT, flags,
-                            self.timeout_ms, self.failsafe_action, tuple(self.calibrations))
+                            self.hold_ms, self.release_ms, self.failsafe_action,
+                            tuple(self.calibrations))
 
     # ---- time -------------------------------------------------------------------------------
 
@@ -207,16 +215,21 @@ class SimulatedFirmware:
         self._failsafe_check()
 
     def _failsafe_check(self) -> None:
-        if self.enabled and not self.failsafe and \
-                self.now_ms - self._last_valid_ms >= self.timeout_ms:
+        """Two stages (PROTOCOL.md §5): hold_ms of silence latches the failsafe and holds;
+        release_ms of silence applies the configured action. Armed only while enabled."""
+        if not self.enabled:
+            return
+        silence = self.now_ms - self._last_valid_ms
+        if not self.failsafe and silence >= self.hold_ms:
             self.failsafe = True
+            self._set_targets(self._held_targets())
+        if self.failsafe and self._active_action is None and silence >= self.release_ms:
             self._active_action = self.failsafe_action
             if self.failsafe_action == P.FailsafeAction.HOME:
                 self._set_targets([c.centre_ticks for c in self.calibrations])
-            else:
+            elif self.failsafe_action == P.FailsafeAction.RELEASE:
                 self._set_targets(self._held_targets())
-                if self.failsafe_action == P.FailsafeAction.RELEASE:
-                    self.enabled = False
+                self.enabled = False
 
     def _period_update(self) -> None:
         if not self.enabled:
@@ -345,7 +358,7 @@ class SimulatedFirmware:
                 self._at_limit[i] = True
             return ack()
         if isinstance(msg, P.SaveCalibration):
-            rec = encode_eeprom_record(tuple(self.calibrations), self.timeout_ms,
+            rec = encode_eeprom_record(tuple(self.calibrations), self.hold_ms, self.release_ms,
                                        self.failsafe_action)
             self.eeprom[:len(rec)] = rec
             if bytes(self.eeprom[:len(rec)]) != rec:   # read-back check, as the firmware does
@@ -362,9 +375,10 @@ class SimulatedFirmware:
             self._set_targets(self._held_targets())
             return ack()
         if isinstance(msg, P.SetFailsafe):
-            if not _valid_failsafe(msg.timeout_ms, msg.action):
+            if not _valid_failsafe(msg.hold_ms, msg.release_ms, msg.action):
                 return nak(NakCode.VALUE)
-            self.timeout_ms, self.failsafe_action = msg.timeout_ms, msg.action
+            self.hold_ms, self.release_ms = msg.hold_ms, msg.release_ms
+            self.failsafe_action = msg.action
             return ack()
         return nak(NakCode.UNKNOWN_TYPE)   # pragma: no cover - every host type is handled above
 

@@ -369,7 +369,8 @@ def test_firmware_in_the_loop(harness: Harness):
         hello = link.request(P.Hello(P.PROTOCOL_VERSION), timeout=2.0)
         assert isinstance(hello, P.HelloReply), hello
         assert hello.protocol_version == P.PROTOCOL_VERSION and hello.servo_count == 3
-        assert hello.fw_version == (0, 1, 0)
+        assert hello.fw_version == (0, 2, 0)
+        assert (hello.hold_ms, hello.release_ms, hello.action) == (250, 3000, 0)
         assert hello.calibrations == (P.DEFAULT_CALIBRATION,) * 3 and hello.flags == 0
 
         st = _status(link)
@@ -425,13 +426,27 @@ def test_firmware_in_the_loop(harness: Harness):
         assert max(steps) <= DEFAULT_STEP_TICKS * CYCLES_PER_TICK + 4, f"jump after clear: {ws}"
         _wait_width(harness, 0, 2000 * CYCLES_PER_TICK)
 
-        # Release failsafe after the default 250 ms of silence: the pulses stop (disabled).
-        # Timing: the last host frame is a GET_STATUS whose uptime is its arrival (firmware
-        # ms since reset = simulated ms); the failsafe latched within the 20 ms period that
-        # began with the last pulse on the pins.
-        assert link.request(P.SetFailsafe(250, P.FailsafeAction.RELEASE)) == \
+        # Two-stage failsafe, hold_ms 250, release_ms 600, action release. A slow move (5 ticks
+        # per period) is under way when the host goes silent: the pins stop changing when
+        # stage 1 holds, and the pulses stop when stage 2 releases. Timing: the last host
+        # frame is a GET_STATUS whose uptime is its arrival (firmware ms since reset =
+        # simulated ms); each stage runs at a 20 ms period end, and a pulse computed at a
+        # period end goes out with the next pulse (double-buffered OCR1x).
+        assert link.request(P.SetFailsafe(250, 600, P.FailsafeAction.RELEASE)) == \
             P.Ack(P.SetFailsafe.TYPE)
+        link.send(P.SetTargets((1000, -600, 200), 5))
         t_last_frame = _status(link).uptime_ms
+        time.sleep(0.45)                                  # past hold_ms, before release_ms
+        moving = [e for e in harness.pulses(0) if e.width_cycles is not None]
+        last_change = moving[-1]
+        assert last_change.width_cycles < 4000 * CYCLES_PER_TICK - 16, "move not under way"
+        assert all(e.width_cycles is not None for e in harness.pulses(0)[-3:]), \
+            "released before release_ms"
+        t_rise = last_change.t_ms - last_change.width_cycles / CYCLES_PER_US / 1000.0
+        lo, hi = t_rise - 20 - t_last_frame, t_rise + 20 - t_last_frame
+        print(f"hold failsafe (stage 1) latched {lo:.1f}..{hi:.1f} ms after the last host frame "
+              f"(hold_ms 250)")
+        assert lo <= 250 <= hi, (lo, hi)
         time.sleep(0.35)
         deadline = time.monotonic() + 1.0
         while time.monotonic() < deadline and \
@@ -445,11 +460,12 @@ def test_firmware_in_the_loop(harness: Harness):
         # safe window), and uptime_ms is the arrival time rounded down to the ms.
         last_rise = max(harness.pulses(ch)[-1].last_rise_ms for ch in range(3))
         lo, hi = last_rise - t_last_frame - 1.2, last_rise + 20 - t_last_frame
-        print(f"release failsafe latched {lo:.1f}..{hi:.1f} ms after the last host frame "
-              f"(timeout 250 ms)")
-        assert lo <= 250 <= hi, (lo, hi)
+        print(f"release failsafe (stage 2) applied {lo:.1f}..{hi:.1f} ms after the last host "
+              f"frame (release_ms 600)")
+        assert lo <= 600 <= hi, (lo, hi)
         st = _status(link)
         assert st.flags & P.STATUS_FAILSAFE and not st.flags & P.STATUS_ENABLED
+        assert st.failsafe_action_applied
         assert link.request(P.Enable()) == P.Nak(P.Enable.TYPE, P.NakCode.STATE)
 
         # Every pulse ever measured was a whole pulse inside the default calibration range.
@@ -475,11 +491,12 @@ async def test_firmware_in_the_loop_with_the_host_link(harness: Harness):
     servos = (ServoConfig(name="yaw", center_pulse_us=1520.0),
               ServoConfig(name="pitch", zero_offset_deg=90.0), ServoConfig(name="roll"))
     cfg = SerialConfig(port=harness.pty, handshake_timeout_s=2.0, heartbeat_interval_s=0.05,
-                       status_interval_s=0.1, host_timeout_ms=300, failsafe_action="home")
+                       status_interval_s=0.1, hold_ms=300, release_ms=300,
+                       failsafe_action="home")
     link = SerialLink(cfg, servos)
     hello = await link.connect()
     try:
-        assert hello.protocol_version == 1 and link.stats().fw_version == "0.1.0"
+        assert hello.protocol_version == 2 and link.stats().fw_version == "0.2.0"
         await link.enable()
         q = np.radians([5.0, 95.0, -2.5])          # offsets +100, +100, -50 ticks
         want = (3040 + 100, 3000 + 100, 3000 - 50)
@@ -495,7 +512,7 @@ async def test_firmware_in_the_loop_with_the_host_link(harness: Harness):
     finally:
         await link.close()
     n_before = [len(harness.pulses(ch)) for ch in range(3)]
-    await asyncio.sleep(0.3 + 0.2)             # host_timeout_ms, then a few quarter-speed steps
+    await asyncio.sleep(0.3 + 0.2)             # hold_ms = release_ms, then a few quarter-speed steps
     centre = (3040, 3000, 3000)
     for ch in range(3):
         _wait_width(harness, ch, centre[ch] * CYCLES_PER_TICK)

@@ -56,8 +56,26 @@ class RecordingFirmware(SimulatedFirmware):
         return out
 
 
-class ProtocolTwoFirmware(SimulatedFirmware):
-    protocol_version = 2
+class ProtocolThreeFirmware(SimulatedFirmware):
+    protocol_version = 3
+
+
+class ProtocolOneFirmware(SimulatedFirmware):
+    """A protocol-1 firmware: its HELLO_REPLY has the 36-byte v1 layout (one failsafe time)."""
+    protocol_version = 1
+
+    def hello_reply(self):
+        v1 = bytes((1, 0, 1, 0, 3, 0, 0xFA, 0x00, 0)) + b"".join(c.pack() for c in self.calibrations)
+        return _RawHelloReply(v1)
+
+
+class _RawHelloReply(P.HelloReply):
+    def __init__(self, payload):
+        super().__init__()
+        object.__setattr__(self, "_raw", payload)
+
+    def to_payload(self):
+        return self._raw
 
 
 def max_period_step(trace) -> int:
@@ -114,8 +132,11 @@ def test_calibration_from_config_in_ticks():
 
 def test_heartbeat_must_beat_the_firmware_timeout():
     with pytest.raises(ValueError, match=r"serial.heartbeat_interval_s \(0.3 s\) must be shorter "
-                                         r"than serial.host_timeout_ms \(250 ms\)"):
+                                         r"than serial.hold_ms \(250 ms\)"):
         SerialLink(serial_cfg("sim://", heartbeat_interval_s=0.3), SERVOS)
+    with pytest.raises(ValueError, match=r"serial.release_ms \(200 ms\) must be at least "
+                                         r"serial.hold_ms \(250 ms\)"):
+        SerialLink(serial_cfg("sim://", release_ms=200), SERVOS)
 
 
 # ---- opening ports --------------------------------------------------------------------------
@@ -201,12 +222,16 @@ async def test_handshake_wrong_device_says_what_it_heard():
         os.close(slave)
 
 
-async def test_version_mismatch_names_both_versions():
-    with PtySimTarget(ProtocolTwoFirmware()) as target:
+@pytest.mark.parametrize("fw_cls, words", [
+    (ProtocolThreeFirmware, "firmware speaks protocol 3, host speaks 2"),
+    (ProtocolOneFirmware, "firmware speaks protocol 1, host speaks 2 (firmware 0.1.0)"),
+])
+async def test_version_mismatch_names_both_versions(fw_cls, words):
+    with PtySimTarget(fw_cls()) as target:
         link = SerialLink(serial_cfg(target.path), SERVOS)
         with pytest.raises(LinkError) as exc:
             await link.connect()
-        assert "firmware speaks protocol 2, host speaks 1" in str(exc.value)
+        assert words in str(exc.value)
         assert exc.value.fatal
 
 
@@ -216,12 +241,14 @@ async def test_pty_link_pushes_failsafe_and_calibration_then_streams():
     servos = (ServoConfig(name="yaw", center_pulse_us=1520.0), SERVOS[1], SERVOS[2])
     with PtySimTarget(RecordingFirmware()) as target:
         fw = target.firmware
-        link = SerialLink(serial_cfg(target.path, host_timeout_ms=300, failsafe_action="home"),
+        link = SerialLink(serial_cfg(target.path, hold_ms=300, release_ms=1500,
+                                     failsafe_action="home"),
                           servos)
         hello = await link.connect()
         try:
-            assert hello.protocol_version == 1 and link.stats().fw_version == "0.1.0"
-            assert (fw.timeout_ms, fw.failsafe_action) == (300, P.FailsafeAction.HOME)
+            assert hello.protocol_version == 2 and link.stats().fw_version == "0.2.0"
+            assert (fw.hold_ms, fw.release_ms, fw.failsafe_action) == \
+                (300, 1500, P.FailsafeAction.HOME)
             # Firmware defaults had centre 3000 for servo 0; the config asks 3040.
             (line,) = link.stats().calibration_mismatches
             assert line.startswith("servo 0 (yaw): firmware has min/centre/max 1200/3000/4800")
@@ -281,7 +308,7 @@ async def test_reconnect_after_the_port_vanishes(tmp_path):
         await link.wait_connected(3.0)
         s = link.stats()
         assert s.connects == 2 and s.disconnects == 1 and s.setpoints_not_connected == 1, s
-        assert b.firmware.timeout_ms == 250        # settings pushed again
+        assert (b.firmware.hold_ms, b.firmware.release_ms) == (250, 3000)   # pushed again
         await link.enable()
         link.send_offsets((240, 0, 0))
         await wait_for(lambda: b.firmware.pulses_ticks[0] == 3240,
@@ -332,7 +359,7 @@ async def test_failsafe_latched_then_cleared_resumes_from_current_pulses_without
     def opener(url, baud):
         ports.append(MutablePort(open_sim_port(fw)))
         return ports[-1]
-    link = SerialLink(serial_cfg("sim://", host_timeout_ms=150, heartbeat_interval_s=0.03),
+    link = SerialLink(serial_cfg("sim://", hold_ms=150, heartbeat_interval_s=0.03),
                       SERVOS, opener=opener)
     await link.connect()
     try:
@@ -407,7 +434,7 @@ async def test_full_write_buffer_keeps_only_the_latest_setpoint():
         ports.append(StuckPort(open_sim_port()))
         return ports[-1]
     link = SerialLink(serial_cfg("sim://", heartbeat_interval_s=5, status_interval_s=5,
-                                 host_timeout_ms=60000), SERVOS, opener=opener)
+                                 hold_ms=60000, release_ms=60000), SERVOS, opener=opener)
     await link.connect()
     try:
         await link.enable()
@@ -511,7 +538,7 @@ async def test_end_to_end_over_a_flaky_transport(seed):
     def opener(url, baud):
         ports.append(FlakyPort(open_sim_port(fw), seed, p=0.004))
         return ports[-1]
-    link = SerialLink(serial_cfg("sim://", handshake_timeout_s=3.0, host_timeout_ms=1000),
+    link = SerialLink(serial_cfg("sim://", handshake_timeout_s=3.0, hold_ms=1000),
                       SERVOS, opener=opener)
     await link.connect()
     try:

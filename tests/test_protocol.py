@@ -140,12 +140,25 @@ def test_status_and_hello_reply_layout():
                                          "40 e2 01 00")
     assert st_.enabled and not st_.failsafe and st_.at_limit == (True, True, False)
     assert st_.pulses_us == (1620.0, 1380.0, 1550.0)
-    hr = P.HelloReply(1, (0, 1, 0), 3, 0x04, 250, 1, (P.ServoCalibration(),) * 3)
+    assert P.Status(flags=0x42).failsafe_action_applied and P.Status(flags=0x42).failsafe
+    hr = P.HelloReply(2, (0, 2, 0), 3, 0x04, 250, 3000, 1, (P.ServoCalibration(),) * 3)
     pl = hr.to_payload()
-    assert len(pl) == 36
-    assert pl[:9].hex(" ") == "01 00 01 00 03 04 fa 00 01"
-    assert pl[9:18].hex(" ") == "b0 04 c0 12 b8 0b 01 e0 2e"
-    assert hr.calibration_from_eeprom and hr.fw_version_str == "0.1.0"
+    assert len(pl) == 38
+    assert pl[:11].hex(" ") == "02 00 02 00 03 04 fa 00 b8 0b 01"
+    assert pl[11:20].hex(" ") == "b0 04 c0 12 b8 0b 01 e0 2e"
+    assert hr.calibration_from_eeprom and hr.fw_version_str == "0.2.0"
+    assert P.HelloReply.from_payload(pl) == hr
+    assert P.SetFailsafe(250, 3000, 2).to_payload().hex(" ") == "fa 00 b8 0b 02"
+
+
+def test_hello_reply_of_another_version_decodes_its_version():
+    # A protocol-1 firmware answers with the 36-byte v1 layout: the host still learns both
+    # versions (and reports the mismatch) instead of failing on the length.
+    v1 = bytes((1, 0, 1, 0, 3, 0, 0xFA, 0x00, 0)) + P.ServoCalibration().pack() * 3
+    hr = decode_message(Frame(0x81, 0, v1))
+    assert (hr.protocol_version, hr.fw_version, hr.servo_count) == (1, (0, 1, 0), 3)
+    with pytest.raises(ProtocolError, match="payload length 4, expected 38"):
+        decode_message(Frame(0x81, 0, b"\x01\x00\x01\x00"))
     assert P.SetCalibration(1, P.ServoCalibration(1000, 5000, 2900, -1, 6000)).to_payload() \
         .hex(" ") == "01 e8 03 88 13 54 0b ff 70 17"
 
@@ -177,7 +190,7 @@ def test_round_trip_every_message():
             P.SetTargets((1, 2, 3), 9, (-32768, 32767, 0)),
             P.Enable(), P.Disable(), P.Home(), P.SetCalibration(2, P.ServoCalibration()),
             P.SaveCalibration(), P.GetStatus(), P.Ping(b"\x00" * 8), P.ClearFailsafe(),
-            P.SetFailsafe(60000, 2), P.Ack(3), P.HelloReply(), P.Status(), P.Pong(b"x"),
+            P.SetFailsafe(60000, 60000, 2), P.Ack(3), P.HelloReply(), P.Status(), P.Pong(b"x"),
             P.Nak(2, 4)]
     dec = FrameDecoder()
     for seq, m in enumerate(msgs):
@@ -194,8 +207,8 @@ def test_precise_errors():
         P.decode_body(bytes(body))
     assert str(exc.value) == f"bad CRC: expected 0x{good:04x}, got 0xabcd"
     with pytest.raises(ProtocolError) as exc:
-        decode_message(Frame(0x81, 0, b"\x00" * 12))
-    assert str(exc.value) == "HELLO_REPLY: payload length 12, expected 36"
+        decode_message(Frame(0x81, 0, bytes((P.PROTOCOL_VERSION,)) + b"\x00" * 11))
+    assert str(exc.value) == "HELLO_REPLY: payload length 12, expected 38"
     with pytest.raises(ProtocolError) as exc:
         decode_message(Frame(0x02, 0, b"\x00" * 7))
     assert str(exc.value) == "SET_TARGETS: payload length 7, expected 6, 8 or 14"
@@ -260,9 +273,9 @@ def test_decoder_lone_delimiters_are_not_errors():
 def test_decoder_overflow_counted_once_and_resyncs():
     dec = FrameDecoder()
     good = encode_frame(P.GetStatus(), 3)
-    assert dec.feed(b"\x11" * 41) == []                 # 41 bytes may still be a frame
-    errs = dec.feed(b"\x11")                            # the 42nd is not
-    assert errs == [FrameError("framing", "no delimiter within 41 bytes (frame too long)")]
+    assert dec.feed(b"\x11" * 45) == []                 # 45 bytes may still be a frame
+    errs = dec.feed(b"\x11")                            # the 46th is not
+    assert errs == [FrameError("framing", "no delimiter within 45 bytes (frame too long)")]
     assert dec.feed(b"\x11" * 500) == []                # discarded, not counted again
     assert dec.feed(b"\x22\x00" + good) == [Frame(0x08, 3, b"")]
     assert dec.framing_errors == 1
@@ -273,19 +286,20 @@ def test_decoder_overflow_counted_once_and_resyncs():
 
 def test_decoder_max_body_boundary():
     dec = FrameDecoder()
-    ok = P.cobs_encode(P.encode_body(0x09, 0, b"\x07" * 36)) + b"\x00"      # 40-byte body
-    too_long = P.cobs_encode(P.encode_body(0x09, 0, b"\x07" * 36) + b"\x07") + b"\x00"
-    assert len(ok) == 42 and isinstance(dec.feed(ok)[0], Frame)
+    ok = P.cobs_encode(P.encode_body(0x09, 0, b"\x07" * 40)) + b"\x00"      # 44-byte body
+    too_long = P.cobs_encode(P.encode_body(0x09, 0, b"\x07" * 40) + b"\x07") + b"\x00"
+    assert len(ok) == 46 and isinstance(dec.feed(ok)[0], Frame)
+    assert len(ok) <= 64                               # one USB endpoint packet of the 32U4
     assert dec.feed(too_long)[0].kind == "framing"
-    # A body of 40 bytes with zeros encodes in 41 bytes too.
-    zeros = P.cobs_encode(P.encode_body(0x09, 0, b"\x00" * 36)) + b"\x00"
+    # A body of 44 bytes with zeros encodes in 45 bytes too.
+    zeros = P.cobs_encode(P.encode_body(0x09, 0, b"\x00" * 40)) + b"\x00"
     assert isinstance(dec.feed(zeros)[0], Frame)
 
 
 def test_decoder_short_body_and_bad_cobs():
     dec = FrameDecoder()
     (e1,) = dec.feed(bytes.fromhex("01020300"))
-    assert e1 == FrameError("framing", "frame body of 2 bytes, expected 4..40")
+    assert e1 == FrameError("framing", "frame body of 2 bytes, expected 4..44")
     (e2,) = dec.feed(bytes.fromhex("0511223300"))
     assert e2.kind == "framing" and "runs past the end" in e2.reason
     assert dec.framing_errors == 2 and dec.crc_errors == 0

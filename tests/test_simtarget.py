@@ -85,7 +85,7 @@ FULL = 12000 * 20 // 1000     # 240 ticks per period at the default 12000 ticks/
 # ---- the vectors file -----------------------------------------------------------------------
 
 def test_vectors_file_format():
-    assert VECTORS["protocol_version"] == P.PROTOCOL_VERSION == 1
+    assert VECTORS["protocol_version"] == P.PROTOCOL_VERSION == 2
     assert set(VECTORS) == {"protocol_version", "crc", "cobs", "frames", "scripts"}
     for sc in VECTORS["scripts"]:
         assert set(sc) == {"name", "eeprom", "steps"}
@@ -173,8 +173,8 @@ def test_generic_invariants_of_all_scripts():
                     assert rtype == P.GetStatus.TYPE and m.uptime_ms == stp["t_ms"]
                     assert all(500 <= p <= 5200 for p in m.pulses_ticks)
                 elif isinstance(m, P.HelloReply):
-                    assert rtype == P.Hello.TYPE and m.protocol_version == 1
-                    assert m.fw_version == (0, 1, 0) and m.servo_count == 3
+                    assert rtype == P.Hello.TYPE and m.protocol_version == 2
+                    assert m.fw_version == (0, 2, 0) and m.servo_count == 3
                 elif isinstance(m, P.Pong):
                     assert rtype == P.Ping.TYPE and m.data == req.data
             # Every request but SET_TARGETS gets exactly one reply; SET_TARGETS none or a NAK.
@@ -199,7 +199,7 @@ def test_vector_coverage():
 
 def test_vector_handshake_defaults():
     (t0, (hr,)), *_ = replies("handshake")
-    assert hr.flags == 0 and hr.timeout_ms == 250 and hr.action == P.FailsafeAction.HOLD
+    assert hr.flags == 0 and (hr.hold_ms, hr.release_ms) == (250, 3000) and hr.action == P.FailsafeAction.HOLD
     assert hr.calibrations == (P.ServoCalibration(1200, 4800, 3000, 1, 12000),) * 3
     assert [s.pulses_ticks for _, s in statuses("handshake")] == [(3000, 3000, 3000)] * 2
     assert isinstance(replies("handshake")[2][1][0], P.Pong)   # lone 0x00s ignored
@@ -207,7 +207,7 @@ def test_vector_handshake_defaults():
 
 def test_vector_version_mismatch():
     r = replies("hello_version_mismatch")
-    assert r[0][1][0].protocol_version == 1                   # the firmware's own version
+    assert r[0][1][0].protocol_version == 2                   # the firmware's own version
     assert naks("hello_version_mismatch")[:4] == [(2, 5), (3, 5), (5, 5), (2, 5)]
     assert isinstance(r[7][1][0], P.Ack)                      # ENABLE after a good HELLO
     assert naks("hello_version_mismatch")[-1] == (1, 2)       # empty HELLO
@@ -277,7 +277,7 @@ def test_vector_rate_extrapolation():
 
 def test_vector_rate_stops_at_failsafe():
     st_ = dict(statuses("rate_stops_at_failsafe_and_bad_lengths"))
-    # t_rx = 1, timeout 50: the 60 check latches before that update; periods 20 and 40 ran.
+    # t_rx = 1, hold_ms 50: the 60 check latches before that update; periods 20 and 40 ran.
     held = tuple(3000 + trunc_div(r * 39, 1000) for r in (-3000, 3000, 1000))
     assert st_[100].pulses_ticks == held and st_[100].failsafe
     assert st_[200].pulses_ticks == held
@@ -316,11 +316,11 @@ def test_vector_crc_and_framing_errors():
     assert st_[6].framing_errors == 3          # short body, bad COBS, overlong
     assert st_[9].framing_errors == 4          # overflow across steps counted once
     assert st_[11].framing_errors == 5         # junk glued to a frame
-    assert st_[16].framing_errors == 6         # 41-byte body
+    assert st_[16].framing_errors == 6         # 45-byte body
     assert st_[60].pulses_ticks == (3000, 3000, 3000)   # corrupt SET_TARGETS never applied
     r = dict(replies("crc_and_framing_errors_resync"))
     assert r[1] == [] and r[2] == [] and r[12] == [] and r[13] == [P.Pong(b"frag")]
-    assert r[14] == [P.Nak(P.Ping.TYPE, P.NakCode.LENGTH)]    # 40-byte body is a frame
+    assert r[14] == [P.Nak(P.Ping.TYPE, P.NakCode.LENGTH)]    # 44-byte body is a frame
 
 
 def test_vector_failsafe_hold():
@@ -344,13 +344,36 @@ def test_vector_failsafe_boundary():
     st_ = dict(statuses("failsafe_boundary"))
     assert not st_[1000].failsafe and not st_[1249].failsafe and not st_[1498].failsafe
     assert st_[1748].failsafe                                  # 1748 - 1498 == 250
+    assert st_[1748].enabled and not st_[1748].failsafe_action_applied   # stage 1: holding
     assert not st_[1800].failsafe
+
+
+def test_vector_failsafe_two_stages():
+    st_ = dict(statuses("failsafe_two_stage_release"))
+    # hold_ms 100, release_ms 300, action release; last frame (PING) at 60.
+    held = (3200, 3000, 2800)
+    assert st_[200].failsafe and st_[200].enabled and not st_[200].failsafe_action_applied
+    assert st_[200].pulses_ticks == held
+    # GET_STATUS at 200 is a valid frame: the silence restarts, stage 2 waits for 300 ms more.
+    assert st_[499].enabled and not st_[499].failsafe_action_applied    # 299 ms: not yet
+    assert st_[799].failsafe_action_applied and not st_[799].enabled   # exactly 300 ms
+    assert st_[799].failsafe and st_[799].pulses_ticks == held         # released, not moved
+    assert st_[800].flags == 0                                          # cleared, still disabled
+    st_ = dict(statuses("failsafe_two_stage_home"))
+    # hold_ms 100, release_ms 200, action home; last frame at 1: holds from the 120 check (the
+    # servos reached (4000, 2000) at period 100), homes at quarter speed from the 220 check.
+    quarter = FULL // 4
+    k = periods_between(200, 290)
+    assert st_[290].pulses_ticks == (4000 - k * quarter, 2000 + k * quarter, 3000) == \
+        (3760, 2240, 3000)
+    assert st_[290].failsafe and st_[290].failsafe_action_applied and st_[290].enabled
+    assert st_[340].pulses_ticks == st_[290].pulses_ticks and st_[340].flags == P.STATUS_ENABLED
 
 
 def test_vector_failsafe_home_quarter_speed():
     st_ = dict(statuses("failsafe_home_quarter_speed"))
     quarter = FULL // 4
-    # Last valid frame (PING) at 90, timeout 100: latched at the 200 check; the 200 update is
+    # Last valid frame (PING) at 90, hold_ms = release_ms = 100: latched and homing at the 200 check; the 200 update is
     # the first home step. Pulses were at (4000, 2000) since period 100.
     for t in (250, 400):
         k = periods_between(180, t)
@@ -372,14 +395,16 @@ def test_vector_failsafe_release():
 
 def test_vector_calibration_validation():
     assert naks("set_calibration_validation") == [(6, 3)] * 9 + [(6, 2)] * 2 + \
-        [(11, 3)] * 3 + [(11, 2)]
+        [(11, 3)] * 4 + [(11, 2)]                  # hold < 20, release > 60000, action 3,
+    #                                                 release < hold; 4-byte payload
     hellos = [m for _, ms in replies("set_calibration_validation") for m in ms
               if isinstance(m, P.HelloReply)]
     assert hellos[1].calibrations[0] == P.ServoCalibration(500, 5200, 2999, 1, 1)
     assert hellos[1].calibrations[2] == P.ServoCalibration(3200, 4000, 3500, -1, 12000)
     (t, s), = statuses("set_calibration_validation")
     assert s.pulses_ticks == (3000, 3000, 3000)                # disabled: no move, no jump
-    assert (hellos[2].timeout_ms, hellos[2].action) == (60000, P.FailsafeAction.HOME)
+    assert (hellos[2].hold_ms, hellos[2].release_ms, hellos[2].action) == \
+        (60000, 60000, P.FailsafeAction.HOME)
     st2 = dict(statuses("set_calibration_reclamps_while_enabled"))
     # only the target is clamped: the pulse slews into the new range (60 ticks per period)
     assert st2[102].pulses_ticks[1] == 4000 and st2[102].at_limit == (False, True, False)
@@ -399,7 +424,7 @@ def test_vector_save_calibration_survives_reset():
     hr = after[0]
     assert hr.calibration_from_eeprom and hr.flags == P.HELLO_CAL_EEPROM
     assert hr.calibrations[1] == P.ServoCalibration(1000, 5000, 2900, -1, 6000)
-    assert (hr.timeout_ms, hr.action) == (500, P.FailsafeAction.HOME)
+    assert (hr.hold_ms, hr.release_ms, hr.action) == (500, 4000, P.FailsafeAction.HOME)
     st_ = statuses("save_calibration_then_reset")
     assert st_[0][1].calibration_from_eeprom                   # set by SAVE
     assert st_[1][1].pulses_ticks == (3100, 2800, 3100)        # direction -1 on servo 1
@@ -409,25 +434,27 @@ def test_vector_save_calibration_survives_reset():
 
 def test_vector_eeprom_images():
     hr = replies("eeprom_valid_record")[0][1][0]
-    assert hr.calibration_from_eeprom and hr.timeout_ms == 1000 and hr.action == 2
+    assert hr.calibration_from_eeprom and (hr.hold_ms, hr.release_ms, hr.action) == (1000, 2000, 2)
     assert hr.calibrations[2] == P.ServoCalibration(800, 5200, 2000, -1, 400)
     for name in ("eeprom_bad_crc_defaults", "eeprom_invalid_values_defaults",
-                 "eeprom_bad_magic_defaults"):
+                 "eeprom_bad_magic_defaults", "eeprom_invalid_failsafe_defaults",
+                 "eeprom_v1_record_defaults"):
         hr = replies(name)[0][1][0]
         assert not hr.calibration_from_eeprom
-        assert hr.calibrations == (P.ServoCalibration(),) * 3 and hr.timeout_ms == 250
+        assert hr.calibrations == (P.ServoCalibration(),) * 3
+        assert (hr.hold_ms, hr.release_ms, hr.action) == (250, 3000, 0)
 
 
 def test_eeprom_record_layout_literal():
-    rec = encode_eeprom_record((P.ServoCalibration(),) * 3, 250, 0)
-    assert len(rec) == 35
-    assert rec[:3].hex(" ") == "56 47 01"
+    rec = encode_eeprom_record((P.ServoCalibration(),) * 3, 250, 3000, 0)
+    assert len(rec) == 37
+    assert rec[:3].hex(" ") == "56 47 02"
     assert rec[3:12].hex(" ") == "b0 04 c0 12 b8 0b 01 e0 2e"
-    assert rec[30:33].hex(" ") == "fa 00 00"
-    assert int.from_bytes(rec[33:], "little") == P.crc16_ccitt_false(rec[:33])
+    assert rec[30:35].hex(" ") == "fa 00 b8 0b 00"
+    assert int.from_bytes(rec[35:], "little") == P.crc16_ccitt_false(rec[:35])
     fw = SimulatedFirmware()
     fw.receive(P.encode_frame(P.SaveCalibration(), 0))
-    assert bytes(fw.eeprom[:35]) == rec and fw.eeprom[35:] == b"\xff" * (EEPROM_SIZE - 35)
+    assert bytes(fw.eeprom[:37]) == rec and fw.eeprom[37:] == b"\xff" * (EEPROM_SIZE - 37)
 
 
 def test_vector_unknown_and_length_naks():
@@ -529,9 +556,9 @@ def test_pty_target_thread_answers_and_failsafes_on_wall_clock():
     with PtySimTarget() as target:
         fd = os.open(target.path, os.O_RDWR | os.O_NOCTTY)
         try:
-            (hr,) = _exchange(fd, P.encode_frame(P.Hello(1), 0), 1)
+            (hr,) = _exchange(fd, P.encode_frame(P.Hello(P.PROTOCOL_VERSION), 0), 1)
             assert isinstance(hr, P.HelloReply)
-            msgs = _exchange(fd, P.encode_frame(P.SetFailsafe(40, 0), 1)
+            msgs = _exchange(fd, P.encode_frame(P.SetFailsafe(40, 40, 0), 1)
                              + P.encode_frame(P.Enable(), 2), 2)
             assert msgs == [P.Ack(0x0B), P.Ack(0x03)]
             time.sleep(0.12)                  # silence > 40 ms: the runner latches on its own
@@ -598,7 +625,7 @@ def test_sim_target_cli_prints_pty_path_and_serves(tmp_path):
         proc.wait(5)
     assert proc.returncode == 0, proc.stderr.read()
     assert not os.path.exists(link)
-    assert eeprom.read_bytes()[:3] == b"\x56\x47\x01"       # SAVE persisted to the image file
+    assert eeprom.read_bytes()[:3] == b"\x56\x47\x02"       # SAVE persisted to the image file
 
 
 def test_sim_target_cli_bad_flags_one_line():

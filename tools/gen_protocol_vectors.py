@@ -33,6 +33,9 @@ OUT = REPO / "tests" / "vectors" / "protocol_vectors.json"
 HOLD, HOME, RELEASE = P.FailsafeAction.HOLD, P.FailsafeAction.HOME, P.FailsafeAction.RELEASE
 
 
+V = P.PROTOCOL_VERSION
+
+
 def raw(msg_type: int, payload: bytes = b"") -> tuple[int, bytes]:
     """A frame with an arbitrary type/payload (for NAK cases)."""
     return (msg_type, bytes(payload))
@@ -104,20 +107,20 @@ def scripts() -> list[dict]:
     out = []
 
     s = Script("handshake")
-    s.send(0, Hello(1))
+    s.send(0, Hello(V))
     s.send(5, GetStatus())
     s.bytes(6, b"\x00\x00" + s.frame(Ping(b"hi")))   # lone delimiters are ignored
     s.send(7, GetStatus())
     out.append(s)
 
     s = Script("hello_version_mismatch")
-    s.send(0, Hello(2))
+    s.send(0, Hello(V + 1))
     s.send(1, SetTargets((100, 0, 0)))
     s.send(2, Enable())
     s.send(3, Home())
     s.send(4, GetStatus(), Ping(b"\x01"), Disable())   # not version-gated
     s.send(5, raw(P.SetTargets.TYPE, b"\x00" * 7))      # version is checked before length
-    s.send(6, Hello(1))
+    s.send(6, Hello(V))
     s.send(7, Enable())
     s.send(8, raw(P.Hello.TYPE, b"\x01\xaa\xbb"))       # longer HELLO: answered
     s.send(9, raw(P.Hello.TYPE, b""))                   # empty HELLO: NAK length
@@ -125,7 +128,7 @@ def scripts() -> list[dict]:
     out.append(s)
 
     s = Script("enable_set_targets_slew")
-    s.send(0, Hello(1), Enable())
+    s.send(0, Hello(V), Enable())
     s.send(1, SetTargets((1000, -1000, 100)))
     s.send(19, GetStatus())          # no period end yet: still centre
     s.send(20, GetStatus())          # period 20 ran: one step of 240 ticks
@@ -137,7 +140,7 @@ def scripts() -> list[dict]:
     out.append(s)
 
     s = Script("enable_disable_keeps_pulse")
-    s.send(0, Hello(1), Enable(), SetTargets((1000, 1000, -1000)))
+    s.send(0, Hello(V), Enable(), SetTargets((1000, 1000, -1000)))
     s.send(41, Disable())            # two periods ran: 480 ticks
     s.send(100, GetStatus())         # disabled: no pulse updates
     s.send(101, Enable())            # targets := commanded pulses
@@ -147,7 +150,7 @@ def scripts() -> list[dict]:
     out.append(s)
 
     s = Script("max_step")
-    s.send(0, Hello(1), Enable(), SetTargets((1000, -1000, 1000), 50))
+    s.send(0, Hello(V), Enable(), SetTargets((1000, -1000, 1000), 50))
     s.send(60, GetStatus())          # 3 periods x 50
     s.send(61, SetTargets((1000, -1000, 1000)))          # no max_step: speed limit only
     s.send(80, GetStatus())
@@ -162,7 +165,7 @@ def scripts() -> list[dict]:
     out.append(s)
 
     s = Script("set_targets_rate_extrapolation")
-    s.send(0, Hello(1), SetCalibration(2, cal(direction=-1)), Enable())
+    s.send(0, Hello(V), SetCalibration(2, cal(direction=-1)), Enable())
     s.send(5, SetTargets((0, 0, 100), 0, (1000, -1001, 500)))
     s.send(6, GetStatus())           # at receipt: offsets only
     s.send(20, GetStatus())          # dt 15: +15, trunc(-15.015) = -15, trunc(7.5) = 7
@@ -181,7 +184,7 @@ def scripts() -> list[dict]:
     out.append(s)
 
     s = Script("rate_stops_at_failsafe_and_bad_lengths")
-    s.send(0, Hello(1), SetFailsafe(50, HOLD), Enable())
+    s.send(0, Hello(V), SetFailsafe(50, 1000, HOLD), Enable())
     s.send(1, SetTargets((0, 0, 0), 0, (-3000, 3000, 1000)))
     s.send(100, GetStatus())         # latched at the 60 check: the rate no longer moves targets
     s.send(200, GetStatus())
@@ -190,7 +193,7 @@ def scripts() -> list[dict]:
     out.append(s)
 
     s = Script("clamp_at_limit_direction")
-    s.send(0, Hello(1), SetCalibration(2, cal(direction=-1)), Enable())
+    s.send(0, Hello(V), SetCalibration(2, cal(direction=-1)), Enable())
     s.send(1, SetTargets((2000, -32768, 500)))
     s.send(2, GetStatus())           # at-limit flags at once (targets clamped)
     s.send(200, GetStatus())         # 8 periods: 4800 / 1200 reached, servo 2 at 2500
@@ -201,7 +204,7 @@ def scripts() -> list[dict]:
     out.append(s)
 
     s = Script("sequence_dropped_out_of_order")
-    s.send(0, Hello(1), seq=0)
+    s.send(0, Hello(V), seq=0)
     s.send(1, Enable())                               # seq 1
     s.send(2, SetTargets((100, 0, 0)), seq=2)
     s.send(3, SetTargets((300, 0, 0)), seq=5)         # 3, 4 lost: dropped += 2
@@ -214,7 +217,7 @@ def scripts() -> list[dict]:
     s.send(42, GetStatus(), seq=(135 + 129) % 256)    # d = 129: out of order
     s.send(43, GetStatus(), seq=255)                  # d = 120 from 135: dropped += 119
     s.send(44, GetStatus(), seq=0)                    # wraps 255 -> 0: in order
-    s.send(45, Hello(1), seq=77)                      # HELLO restarts the tracking
+    s.send(45, Hello(V), seq=77)                      # HELLO restarts the tracking
     s.send(46, GetStatus(), seq=78)
     out.append(s)
 
@@ -227,7 +230,7 @@ def scripts() -> list[dict]:
     out.append(s)
 
     s = Script("crc_and_framing_errors_resync")
-    s.send(0, Hello(1), Enable())
+    s.send(0, Hello(V), Enable())
     s.bytes(1, corrupt_last_crc(s.frame(GetStatus())))                 # CRC error, no reply
     s.bytes(2, corrupt_last_crc(s.frame(SetTargets((1000, 0, 0)))))   # never applied
     s.send(3, GetStatus())
@@ -242,17 +245,17 @@ def scripts() -> list[dict]:
     whole = s.frame(Ping(b"frag"))
     s.bytes(12, whole[:3])                          # a frame split over two reads
     s.bytes(13, whole[3:])
-    s.bytes(14, P.cobs_encode(P.encode_body(P.Ping.TYPE, s.seq, b"\x07" * 36)) + b"\x00")
-    s.seq += 1                                       # 40-byte body: accepted, NAK length
-    s.bytes(15, P.cobs_encode(P.encode_body(P.Ping.TYPE, s.seq, b"\x07" * 36)
-                              + b"\x07") + b"\x00")  # 41-byte body: framing error
+    s.bytes(14, P.cobs_encode(P.encode_body(P.Ping.TYPE, s.seq, b"\x07" * 40)) + b"\x00")
+    s.seq += 1                                       # 44-byte body: accepted, NAK length
+    s.bytes(15, P.cobs_encode(P.encode_body(P.Ping.TYPE, s.seq, b"\x07" * 40)
+                              + b"\x07") + b"\x00")  # 45-byte body: framing error
     s.seq += 1
     s.send(16, GetStatus())
     s.send(60, GetStatus())                          # the corrupt SET_TARGETS moved nothing
     out.append(s)
 
     s = Script("failsafe_hold_latched_then_clear")
-    s.send(0, Hello(1), Enable())
+    s.send(0, Hello(V), Enable())
     s.send(10, SetTargets((1500, -1500, 1000), 50))
     s.send(300, GetStatus())         # failsafe at the 260 check: 12 periods of 50 ran
     s.send(301, SetTargets((0, 0, 0)))
@@ -269,7 +272,7 @@ def scripts() -> list[dict]:
     out.append(s)
 
     s = Script("failsafe_boundary")
-    s.send(0, Hello(1))
+    s.send(0, Hello(V))
     s.send(1000, GetStatus())        # disabled: the failsafe is not armed
     s.send(1000, Enable())
     s.send(1249, GetStatus())        # 249 ms of silence: not yet (and the timer restarts)
@@ -279,7 +282,7 @@ def scripts() -> list[dict]:
     out.append(s)
 
     s = Script("failsafe_home_quarter_speed")
-    s.send(0, Hello(1), SetFailsafe(100, HOME), Enable())
+    s.send(0, Hello(V), SetFailsafe(100, 100, HOME), Enable())
     s.send(1, SetTargets((1000, -1000, 0)))
     s.send(90, Ping())               # keep-alive; 1000 reached at period 100
     s.send(250, GetStatus())         # failsafe at the 200 check; 60 ticks per period home
@@ -290,8 +293,25 @@ def scripts() -> list[dict]:
     s.send(481, GetStatus())
     out.append(s)
 
+    s = Script("failsafe_two_stage_release")
+    s.send(0, Hello(V), SetFailsafe(100, 300, RELEASE), Enable(), SetTargets((200, 0, -200)))
+    s.send(60, Ping())               # silence restarts at 60
+    s.send(200, GetStatus())         # stage 1 at the 160 check: latched, holding, enabled
+    s.send(499, GetStatus())         # 299 ms of silence: the host is back, no release
+    s.send(799, GetStatus())         # exactly 300 ms: stage 2, released before the bytes
+    s.send(800, ClearFailsafe(), GetStatus())
+    out.append(s)
+
+    s = Script("failsafe_two_stage_home")
+    s.send(0, Hello(V), SetFailsafe(100, 200, HOME), Enable())
+    s.send(1, SetTargets((1000, -1000, 0)))
+    s.send(290, GetStatus())         # held from the 120 check, home from 220: 4 steps of 60
+    s.send(291, ClearFailsafe())
+    s.send(340, GetStatus())         # cleared: targets = pulses, nothing moves
+    out.append(s)
+
     s = Script("failsafe_release")
-    s.send(0, Hello(1), SetFailsafe(50, RELEASE), Enable(), SetTargets((200, 0, -200)))
+    s.send(0, Hello(V), SetFailsafe(50, 50, RELEASE), Enable(), SetTargets((200, 0, -200)))
     s.send(100, GetStatus())         # released at the 60 check: disabled, pulse kept
     s.send(101, SetTargets((0, 0, 0)))
     s.send(102, ClearFailsafe())
@@ -301,7 +321,7 @@ def scripts() -> list[dict]:
     out.append(s)
 
     s = Script("set_calibration_validation")
-    s.send(0, Hello(1))
+    s.send(0, Hello(V))
     s.send(1, SetCalibration(3, cal()))                       # servo out of range
     s.send(2, SetCalibration(0, cal(min_t=499)))
     s.send(3, SetCalibration(0, cal(max_t=5201)))
@@ -315,14 +335,15 @@ def scripts() -> list[dict]:
     s.send(11, raw(P.SetCalibration.TYPE, SetCalibration(0, cal()).to_payload() + b"\x00"))
     s.send(12, SetCalibration(0, cal(min_t=500, max_t=5200, centre=2999, speed=1)))
     s.send(13, SetCalibration(2, cal(min_t=3200, max_t=4000, centre=3500, direction=-1)))
-    s.send(14, Hello(1), GetStatus())                         # disabled: pulse kept at 3000
-    s.send(15, SetFailsafe(19, HOLD), SetFailsafe(60001, HOLD), SetFailsafe(250, 3),
-           raw(P.SetFailsafe.TYPE, b"\xfa\x00"))
-    s.send(16, SetFailsafe(20, RELEASE), SetFailsafe(60000, HOME), Hello(1))
+    s.send(14, Hello(V), GetStatus())                         # disabled: pulse kept at 3000
+    s.send(15, SetFailsafe(19, 3000, HOLD), SetFailsafe(250, 60001, HOLD),
+           SetFailsafe(250, 3000, 3), SetFailsafe(300, 299, HOLD),   # release_ms < hold_ms
+           raw(P.SetFailsafe.TYPE, b"\xfa\x00\xb8\x0b"))
+    s.send(16, SetFailsafe(20, 20, RELEASE), SetFailsafe(60000, 60000, HOME), Hello(V))
     out.append(s)
 
     s = Script("set_calibration_reclamps_while_enabled")
-    s.send(0, Hello(1), Enable(), SetTargets((0, 1000, 0)))
+    s.send(0, Hello(V), Enable(), SetTargets((0, 1000, 0)))
     s.send(100, GetStatus())                                  # servo 1 at 4000
     s.send(101, SetCalibration(1, cal(max_t=3800, speed=3000)))  # only the target is clamped
     s.send(102, GetStatus())                                  # pulse still 4000: no jump
@@ -333,7 +354,7 @@ def scripts() -> list[dict]:
     out.append(s)
 
     s = Script("set_calibration_disabled_then_enable_slews_in")
-    s.send(0, Hello(1), Enable(), SetTargets((-1000, 0, 0)))
+    s.send(0, Hello(V), Enable(), SetTargets((-1000, 0, 0)))
     s.send(100, Disable(), GetStatus())                       # servo 0 at 2000, disabled
     s.send(101, SetCalibration(0, cal(min_t=2400, speed=3000)))
     s.send(102, Enable(), GetStatus())                        # target 2400, pulse still 2000
@@ -342,39 +363,52 @@ def scripts() -> list[dict]:
     out.append(s)
 
     s = Script("save_calibration_then_reset")
-    s.send(0, Hello(1))
-    s.send(1, SetCalibration(1, cal(1000, 5000, 2900, -1, 6000)), SetFailsafe(500, HOME))
+    s.send(0, Hello(V))
+    s.send(1, SetCalibration(1, cal(1000, 5000, 2900, -1, 6000)), SetFailsafe(500, 4000, HOME))
     s.send(2, SaveCalibration(), GetStatus())                 # flags: calibration from EEPROM
     s.send(3, Enable(), SetTargets((100, 100, 100)))
     s.send(50, GetStatus())
     s.reset()                                                 # watchdog / power cycle
-    s.send(0, Hello(1), seq=0)
+    s.send(0, Hello(V), seq=0)
     s.send(5, GetStatus())                                    # centre pulses, disabled
     out.append(s)
 
     good = encode_eeprom_record((cal(1100, 4900, 3100, 1, 9000), cal(), cal(800, 5200, 2000, -1, 400)),
-                                1000, RELEASE)
+                                1000, 2000, RELEASE)
     s = Script("eeprom_valid_record", eeprom=good)
-    s.send(0, Hello(1), GetStatus())
-    s.send(1, SetFailsafe(250, HOLD), SaveCalibration())
+    s.send(0, Hello(V), GetStatus())
+    s.send(1, SetFailsafe(250, 3000, HOLD), SaveCalibration())
     out.append(s)
 
     bad_crc = bytearray(good)
     bad_crc[-1] ^= 0x01
     s = Script("eeprom_bad_crc_defaults", eeprom=bytes(bad_crc))
-    s.send(0, Hello(1), GetStatus())
+    s.send(0, Hello(V), GetStatus())
     out.append(s)
 
-    bad_val = encode_eeprom_record((cal(), cal(1200, 4800, 4800, 1, 12000), cal()), 250, HOLD)
+    bad_val = encode_eeprom_record((cal(), cal(1200, 4800, 4800, 1, 12000), cal()), 250, 3000,
+                                   HOLD)
     s = Script("eeprom_invalid_values_defaults", eeprom=bad_val)
-    s.send(0, Hello(1))
+    s.send(0, Hello(V))
+    out.append(s)
+
+    bad_fs = encode_eeprom_record((cal(),) * 3, 500, 499, HOLD)  # release_ms < hold_ms
+    s = Script("eeprom_invalid_failsafe_defaults", eeprom=bad_fs)
+    s.send(0, Hello(V))
+    out.append(s)
+
+    v1 = struct.pack("<HB", 0x4756, 1) + b"".join(c.pack() for c in (cal(1100, 4900, 3100, 1, 9000),) * 3) \
+        + struct.pack("<HB", 250, HOLD)
+    v1 += struct.pack("<H", P.crc16_ccitt_false(v1))
+    s = Script("eeprom_v1_record_defaults", eeprom=v1)      # record of protocol 1: not loaded
+    s.send(0, Hello(V))
     out.append(s)
 
     bad_magic = bytearray(good)
     bad_magic[0] ^= 0xFF
     bad_magic[-2:] = struct.pack("<H", P.crc16_ccitt_false(bytes(bad_magic[:-2])))
     s = Script("eeprom_bad_magic_defaults", eeprom=bytes(bad_magic))
-    s.send(0, Hello(1))
+    s.send(0, Hello(V))
     out.append(s)
 
     s = Script("ping_pong")
@@ -388,7 +422,7 @@ def scripts() -> list[dict]:
     out.append(s)
 
     s = Script("bad_length_nak")
-    s.send(0, Hello(1))
+    s.send(0, Hello(V))
     s.send(1, raw(P.Enable.TYPE, b"\x00"), raw(P.Disable.TYPE, b"\x00"),
            raw(P.Home.TYPE, b"\x00\x00"), raw(P.GetStatus.TYPE, b"\x01"),
            raw(P.SaveCalibration.TYPE, b"\x01"), raw(P.ClearFailsafe.TYPE, b"\x01"))
@@ -398,7 +432,7 @@ def scripts() -> list[dict]:
     out.append(s)
 
     s = Script("state_nak_and_home")
-    s.send(0, Hello(1), SetTargets((100, 0, 0)), Home(), ClearFailsafe())
+    s.send(0, Hello(V), SetTargets((100, 0, 0)), Home(), ClearFailsafe())
     s.send(1, Enable(), SetTargets((600, -600, 300)))
     s.send(60, GetStatus())
     s.send(61, Home())
@@ -407,7 +441,7 @@ def scripts() -> list[dict]:
     out.append(s)
 
     s = Script("uptime_long_run")
-    s.send(0, Hello(1))
+    s.send(0, Hello(V))
     s.send(123457, GetStatus())
     out.append(s)
 
@@ -416,7 +450,7 @@ def scripts() -> list[dict]:
 
 def frames() -> list[dict]:
     cases = [
-        ("HELLO v1", Hello(1), 0),
+        (f"HELLO v{V}", Hello(V), 0),
         ("SET_TARGETS", SetTargets((1000, -1000, 0)), 1),
         ("SET_TARGETS with max_step", SetTargets((-32768, 32767, 256), 40), 2),
         ("SET_TARGETS with max_step and rate", SetTargets((100, -200, 0), 0, (12000, -32768, 7)),
@@ -430,7 +464,7 @@ def frames() -> list[dict]:
         ("PING empty", Ping(), 9),
         ("PING 8 bytes with zeros", Ping(b"\x00\x01\x02\x00\x00\xfe\xff\x00"), 10),
         ("CLEAR_FAILSAFE", ClearFailsafe(), 11),
-        ("SET_FAILSAFE", SetFailsafe(250, HOME), 12),
+        ("SET_FAILSAFE", SetFailsafe(250, 3000, HOME), 12),
         ("ACK", P.Ack(P.Enable.TYPE), 3),
         ("HELLO_REPLY defaults", SimulatedFirmware().hello_reply(), 0),
         ("STATUS", P.Status((3240, 2760, 3100), 0x0D, 1, 2, 3, 4, 123456), 8),

@@ -144,7 +144,8 @@ static void set_defaults(fw_core_t *c)
         c->cal[i].direction = 1;
         c->cal[i].max_speed = FW_DEFAULT_MAX_SPEED;
     }
-    c->fs_timeout_ms = FW_DEFAULT_TIMEOUT_MS;
+    c->fs_hold_ms = FW_DEFAULT_HOLD_MS;
+    c->fs_release_ms = FW_DEFAULT_RELEASE_MS;
     c->fs_action = FW_FS_HOLD;
 }
 
@@ -154,10 +155,27 @@ static int cal_valid(uint16_t min, uint16_t max, uint16_t centre, int8_t dir, ui
            max <= FW_PULSE_LIMIT_MAX && (dir == 1 || dir == -1) && speed >= 1;
 }
 
-static int failsafe_valid(uint16_t timeout_ms, uint8_t action)
+/* §4 SET_FAILSAFE: 20 <= hold_ms <= release_ms <= 60000, action hold/home/release */
+static int failsafe_valid(const uint8_t *p)
 {
-    return timeout_ms >= FW_TIMEOUT_MIN_MS && timeout_ms <= FW_TIMEOUT_MAX_MS &&
-           action <= FW_FS_RELEASE;
+    uint16_t hold = get_u16(p), release = get_u16(p + 2);
+    return hold >= FW_TIMEOUT_MIN_MS && hold <= release && release <= FW_TIMEOUT_MAX_MS &&
+           p[4] <= FW_FS_RELEASE;
+}
+
+/* hold_ms, release_ms, action: 5 bytes, as in SET_FAILSAFE */
+static void put_failsafe(uint8_t *p, const fw_core_t *c)
+{
+    put_u16(p, c->fs_hold_ms);
+    put_u16(p + 2, c->fs_release_ms);
+    p[4] = c->fs_action;
+}
+
+static void get_failsafe(fw_core_t *c, const uint8_t *p)
+{
+    c->fs_hold_ms = get_u16(p);
+    c->fs_release_ms = get_u16(p + 2);
+    c->fs_action = p[4];
 }
 
 /* Per servo: min, max, centre, direction, max_speed (9 bytes, as in HELLO_REPLY). */
@@ -177,9 +195,7 @@ static void build_record(const fw_core_t *c, uint8_t *rec)
     for (uint8_t i = 0; i < FW_SERVO_COUNT; ++i) {
         put_cal(rec + 3 + 9 * i, &c->cal[i]);
     }
-    uint8_t *p = rec + 3 + 9 * FW_SERVO_COUNT;
-    put_u16(p, c->fs_timeout_ms);
-    p[2] = c->fs_action;
+    put_failsafe(rec + 3 + 9 * FW_SERVO_COUNT, c);
     put_u16(rec + FW_EEPROM_RECORD_LEN - 2, fw_crc16(rec, FW_EEPROM_RECORD_LEN - 2, 0xFFFFu));
 }
 
@@ -211,12 +227,11 @@ static void load_record(fw_core_t *c)
         }
     }
     const uint8_t *p = rec + 3 + 9 * FW_SERVO_COUNT;
-    if (!failsafe_valid(get_u16(p), p[2])) {
+    if (!failsafe_valid(p)) {
         return;
     }
     memcpy(c->cal, cal, sizeof cal);
-    c->fs_timeout_ms = get_u16(p);
-    c->fs_action = p[2];
+    get_failsafe(c, p);
     c->cal_from_eeprom = 1;
 }
 
@@ -296,22 +311,30 @@ static void apply_setpoint(fw_core_t *c, uint32_t dt_ms)
     }
 }
 
-/* §8: armed only while enabled; latches at now - last valid host frame >= timeout. */
+/* §5/§8: two stages, armed only while enabled. Silence (now - last valid host frame) >=
+ * hold_ms: latch and hold where the servos are. Silence >= release_ms while latched: apply
+ * the configured action once (hold: stay; home; release). */
 static void failsafe_check(fw_core_t *c)
 {
-    if (!c->enabled || c->failsafe || c->now_ms - c->last_host_ms < c->fs_timeout_ms) {
+    if (!c->enabled) {
         return;
     }
-    c->failsafe = 1;
+    uint32_t silence = c->now_ms - c->last_host_ms;
+    if (!c->failsafe && silence >= c->fs_hold_ms) {
+        c->failsafe = 1;
+        targets_hold(c); /* stop where the servos are */
+    }
+    if (!c->failsafe || c->fs_acted || silence < c->fs_release_ms) {
+        return;
+    }
+    c->fs_acted = 1;
     c->active_action = c->fs_action;
     if (c->fs_action == FW_FS_HOME) {
         targets_home(c); /* slews home at a quarter of max_speed, see period_update */
-    } else {
-        targets_hold(c); /* stop where the servos are */
-        if (c->fs_action == FW_FS_RELEASE) {
-            c->enabled = 0;
-            set_outputs(c, 0);
-        }
+    } else if (c->fs_action == FW_FS_RELEASE) {
+        targets_hold(c);
+        c->enabled = 0;
+        set_outputs(c, 0);
     }
 }
 
@@ -331,7 +354,7 @@ static void period_update(fw_core_t *c)
         if (step < 1) {
             step = 1;
         }
-        if (c->failsafe && c->active_action == FW_FS_HOME) {
+        if (c->failsafe && c->fs_acted && c->active_action == FW_FS_HOME) {
             step = (uint16_t)(step / 4u); /* failsafe home: quarter speed */
             if (step < 1) {
                 step = 1;
@@ -375,7 +398,7 @@ void fw_advance(fw_core_t *c, uint32_t now_ms)
 
 static void send_hello_reply(fw_core_t *c, uint8_t seq)
 {
-    uint8_t p[9 + 9 * FW_SERVO_COUNT];
+    uint8_t p[11 + 9 * FW_SERVO_COUNT]; /* 38 bytes */
     p[0] = FW_PROTOCOL_VERSION;
     p[1] = FW_VERSION_MAJOR;
     p[2] = FW_VERSION_MINOR;
@@ -383,10 +406,9 @@ static void send_hello_reply(fw_core_t *c, uint8_t seq)
     p[4] = FW_SERVO_COUNT;
     p[5] = (uint8_t)((c->enabled ? FW_HELLO_ENABLED : 0) | (c->failsafe ? FW_HELLO_FAILSAFE : 0) |
                      (c->cal_from_eeprom ? FW_HELLO_CAL_EEPROM : 0));
-    put_u16(p + 6, c->fs_timeout_ms);
-    p[8] = c->fs_action;
+    put_failsafe(p + 6, c);
     for (uint8_t i = 0; i < FW_SERVO_COUNT; ++i) {
-        put_cal(p + 9 + 9 * i, &c->cal[i]);
+        put_cal(p + 11 + 9 * i, &c->cal[i]);
     }
     send(c, FW_MSG_HELLO_REPLY, seq, p, sizeof p);
 }
@@ -399,7 +421,8 @@ static void send_status(fw_core_t *c, uint8_t seq)
     }
     p[6] = (uint8_t)((c->enabled ? FW_STATUS_ENABLED : 0) | (c->failsafe ? FW_STATUS_FAILSAFE : 0) |
                      (uint8_t)((c->at_limit & 0x07u) << 2) |
-                     (c->cal_from_eeprom ? FW_STATUS_CAL_EEPROM : 0));
+                     (c->cal_from_eeprom ? FW_STATUS_CAL_EEPROM : 0) |
+                     (c->fs_acted ? FW_STATUS_FS_ACTION : 0));
     put_u16(p + 7, c->crc_errors);
     put_u16(p + 9, c->framing_errors);
     put_u16(p + 11, c->dropped);
@@ -436,7 +459,7 @@ static int expected_len(uint8_t type)
     case FW_MSG_SET_CALIBRATION:
         return 10;
     case FW_MSG_SET_FAILSAFE:
-        return 3;
+        return 5;
     case FW_MSG_HELLO:
     case FW_MSG_SET_TARGETS:
     case FW_MSG_PING:
@@ -578,15 +601,15 @@ static void handle_frame(fw_core_t *c, const uint8_t *body, uint8_t body_len)
     case FW_MSG_CLEAR_FAILSAFE:
         /* §5: continue from where the servos are, never towards an old target */
         c->failsafe = 0;
+        c->fs_acted = 0;
         targets_hold(c);
         break;
     case FW_MSG_SET_FAILSAFE:
-        if (!failsafe_valid(get_u16(p), p[2])) {
+        if (!failsafe_valid(p)) {
             nak = FW_NAK_VALUE;
             break;
         }
-        c->fs_timeout_ms = get_u16(p);
-        c->fs_action = p[2];
+        get_failsafe(c, p);
         break;
     default:
         break;
@@ -630,7 +653,7 @@ void fw_rx(fw_core_t *c, const uint8_t *data, size_t n)
         } else if (c->rx_len < FW_WIRE_MAX - 1u) {
             c->rx[c->rx_len++] = b;
         } else {
-            /* §1: a 42nd byte without delimiter is one framing error; resync on the next 0x00 */
+            /* §1: a 46th byte without delimiter is one framing error; resync on the next 0x00 */
             inc_sat(&c->framing_errors);
             c->rx_len = 0;
             c->rx_discard = 1;

@@ -26,19 +26,20 @@
 extern "C" {
 #endif
 
-#define FW_PROTOCOL_VERSION 1u
+#define FW_PROTOCOL_VERSION 2u /* v2: two-stage failsafe */
 #define FW_VERSION_MAJOR 0u
-#define FW_VERSION_MINOR 1u
+#define FW_VERSION_MINOR 2u
 #define FW_VERSION_PATCH 0u
 
 #define FW_SERVO_COUNT 3u
 #define FW_PERIOD_MS 20u /* servo period: Timer1 TOP = 40000 ticks of 0.5 us */
 
-/* §1 sizes: body = type, seq, payload[0..36], crc16 */
+/* §1 sizes: body = type, seq, payload[0..40], crc16; a frame on the wire (46 bytes at most)
+ * fits one 64-byte USB endpoint packet */
 #define FW_BODY_MIN 4u
-#define FW_BODY_MAX 40u
+#define FW_BODY_MAX 44u
 #define FW_PAYLOAD_MAX (FW_BODY_MAX - 4u)
-/* COBS adds one byte per started 254-byte block: 40 bytes -> 41, plus the 0x00 delimiter */
+/* COBS adds one byte per started 254-byte block: 44 bytes -> 45, plus the 0x00 delimiter */
 #define FW_WIRE_MAX (FW_BODY_MAX + 2u)
 
 /* Message types (§4) */
@@ -79,6 +80,7 @@ enum { FW_FS_HOLD = 0, FW_FS_HOME = 1, FW_FS_RELEASE = 2 };
 #define FW_STATUS_FAILSAFE 0x02u
 #define FW_STATUS_AT_LIMIT0 0x04u /* bits 2..4: servo 0..2 target clamped */
 #define FW_STATUS_CAL_EEPROM 0x20u
+#define FW_STATUS_FS_ACTION 0x40u /* release_ms of silence passed: failsafe action applied */
 /* HELLO_REPLY flag bits (§4) */
 #define FW_HELLO_ENABLED 0x01u
 #define FW_HELLO_FAILSAFE 0x02u
@@ -92,17 +94,18 @@ enum { FW_FS_HOLD = 0, FW_FS_HOME = 1, FW_FS_RELEASE = 2 };
 #define FW_DEFAULT_CENTRE 3000u     /* 1500 us */
 #define FW_DEFAULT_MAX 4800u        /* 2400 us */
 #define FW_DEFAULT_MAX_SPEED 12000u /* ticks/s = 6000 us/s */
-#define FW_DEFAULT_TIMEOUT_MS 250u
+#define FW_DEFAULT_HOLD_MS 250u     /* failsafe stage 1: hold position, flag latched */
+#define FW_DEFAULT_RELEASE_MS 3000u /* failsafe stage 2: the configured action */
 #define FW_RATE_CAP_MS 60u /* SET_TARGETS rates extrapolate for at most 60 ms (§4) */
 #define FW_TIMEOUT_MIN_MS 20u
 #define FW_TIMEOUT_MAX_MS 60000u
 
-/* EEPROM record: magic u16 'GV', version u8, 3 x 9 bytes calibration, timeout u16,
- * action u8, crc u16 (all little-endian) */
+/* EEPROM record: magic u16 'GV', version u8, 3 x 9 bytes calibration, hold_ms u16,
+ * release_ms u16, action u8, crc u16 (all little-endian); 37 bytes */
 #define FW_EEPROM_MAGIC 0x4756u
-#define FW_EEPROM_VERSION 1u
+#define FW_EEPROM_VERSION 2u
 #define FW_EEPROM_ADDR 0u
-#define FW_EEPROM_RECORD_LEN (3u + 9u * FW_SERVO_COUNT + 3u + 2u)
+#define FW_EEPROM_RECORD_LEN (3u + 9u * FW_SERVO_COUNT + 5u + 2u)
 
 typedef struct {
     uint16_t min_pulse;    /* ticks */
@@ -145,14 +148,16 @@ typedef struct {
 
     /* configuration (persisted by SAVE_CALIBRATION) */
     fw_cal_t cal[FW_SERVO_COUNT];
-    uint16_t fs_timeout_ms;
+    uint16_t fs_hold_ms;    /* silence before the failsafe latches and holds (stage 1) */
+    uint16_t fs_release_ms; /* silence before fs_action applies (stage 2), >= fs_hold_ms */
     uint8_t fs_action;
     uint8_t cal_from_eeprom; /* calibration in force was loaded from a valid EEPROM record */
 
     /* state */
     uint8_t enabled;
     uint8_t failsafe;      /* latched until CLEAR_FAILSAFE */
-    uint8_t active_action; /* the failsafe action in force when it triggered */
+    uint8_t fs_acted;      /* stage 2 reached: active_action applies until CLEAR_FAILSAFE */
+    uint8_t active_action; /* the failsafe action in force when stage 2 triggered */
     uint8_t version_ok;
     uint8_t seq_valid; /* 0: the next host frame is taken as in order (§2) */
     uint8_t last_seq;

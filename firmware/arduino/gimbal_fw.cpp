@@ -153,7 +153,7 @@ static void hal_pulses(void *, const uint16_t pulse[FW_SERVO_COUNT])
 
 /* ---- transmit queue: whole frames, dropped when full, never waited for -------------------- */
 
-static uint8_t txq[96]; /* two of the largest frames (42 bytes) */
+static uint8_t txq[96]; /* two of the largest frames (46 bytes) */
 static uint8_t txq_len;
 static uint16_t tx_dropped; /* frames not sent for lack of room (diagnostics only) */
 

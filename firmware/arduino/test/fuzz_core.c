@@ -10,7 +10,7 @@
  *     neither the setpoint (targets, max_step, extrapolation) nor enabled/failsafe, and
  *     nothing is sent in reply; a CRC-valid SET_TARGETS of a wrong length does not change the
  *     setpoint either;
- *   - every reply is one well-formed firmware frame (type >= 0x80, CRC ok, <= 42 bytes);
+ *   - every reply is one well-formed firmware frame (type >= 0x80, CRC ok, <= 46 bytes);
  *   - commanded pulses stay inside the calibration range and move at most one slew step per
  *     period (except the re-clamp that SET_CALIBRATION specifies);
  *   - counters never decrease.
@@ -196,7 +196,7 @@ static size_t make_frame(uint8_t *wire)
         len = 10;
         break;
     case 11:
-        len = 3;
+        len = 5;
         break;
     case 9:
         len = (uint8_t)rnd_below(10);
@@ -212,12 +212,14 @@ static size_t make_frame(uint8_t *wire)
         body[2 + i] = (uint8_t)rnd();
     }
     if (type == 1) {
-        body[2] = rnd_below(4) ? 1 : (uint8_t)rnd(); /* mostly the right version */
+        body[2] = rnd_below(4) ? FW_PROTOCOL_VERSION : (uint8_t)rnd(); /* mostly the right version */
     }
     if (type == 11 && rnd_below(2)) { /* keep the failsafe out of the way half of the time */
         body[2] = 0x60;
-        body[3] = 0xEA; /* 60000 ms */
-        body[4] = (uint8_t)rnd_below(3);
+        body[3] = 0xEA; /* hold 60000 ms */
+        body[4] = 0x60;
+        body[5] = 0xEA; /* release 60000 ms */
+        body[6] = (uint8_t)rnd_below(3);
     }
     if (type == 6 && rnd_below(2)) { /* a plausible calibration */
         uint16_t mn = (uint16_t)(500 + rnd_below(2000)), ce = (uint16_t)(mn + 1 + rnd_below(1000));
