@@ -163,6 +163,7 @@ class VirtualSimSource:
         self.fw = firmware or SimulatedFirmware()
         self.pty = pty or SimPty()
         self.link = None                  # set by the runner: the SerialLink, for byte counts
+        self.hold_time = lambda: False    # set by the runner: True while the host is mid-exchange
         self._rx_bytes = 0
         self._lost_bytes = 0              # written by the host into a pty that was unplugged
         self._tx_bytes = 0                # written by the firmware to the host
@@ -194,6 +195,10 @@ class VirtualSimSource:
 
     async def aread(self, timeout_s: float) -> Optional[Frame]:
         await self._settle()
+        deadline = time.monotonic() + DRAIN_TIMEOUT_S
+        while self.hold_time() and time.monotonic() < deadline:
+            await asyncio.sleep(0.0005)
+            await self._settle()
         t_now = self.clock.now()
         if self.camera.unplugged:
             # no frames: time still passes, a frame period per read (the firmware's failsafe
