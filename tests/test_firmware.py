@@ -27,6 +27,7 @@ from gimbal_vbac import protocol as P
 ROOT = Path(__file__).resolve().parents[1]
 FW = ROOT / "firmware" / "arduino"
 BUILD = FW / "build"
+SKETCH = FW / "gimbal_servo"        # the Arduino IDE sketch folder: the firmware's sources
 VECTORS = ROOT / "tests" / "vectors" / "protocol_vectors.json"
 ARDUINO_CORE = Path("/usr/share/arduino/hardware/arduino/avr/cores/arduino/Arduino.h")
 
@@ -128,7 +129,7 @@ def host_vectors_bin() -> Path:
 def test_core_replays_shared_vectors(host_vectors_bin: Path, tmp_path: Path):
     vectors = json.loads(VECTORS.read_text())
     assert vectors["protocol_version"] == P.PROTOCOL_VERSION
-    header = (FW / "fw_core.h").read_text()
+    header = (SKETCH / "fw_core.h").read_text()
     assert re.search(rf"#define FW_PROTOCOL_VERSION {P.PROTOCOL_VERSION}u", header)
     lines = tmp_path / "vectors.txt"
     lines.write_text(vectors_to_lines(vectors))
@@ -186,6 +187,22 @@ def avr_builds() -> dict[str, Path]:
     _require("the AVR firmware build", _missing_avr())
     _make("all", "uart")
     return {"usb": BUILD / "gimbal_fw.elf", "uart": BUILD / "gimbal_fw_uart.elf"}
+
+
+def test_sketch_folder_opens_in_the_arduino_ide():
+    """firmware/arduino/gimbal_servo/ is an Arduino IDE sketch: the .ino is named after the
+    folder, and the folder holds exactly the sources the Makefile builds (the IDE compiles
+    every .ino/.c/.cpp in it; test and simulator code with their own main() stay outside)."""
+    ino = SKETCH / "gimbal_servo.ino"
+    assert ino.is_file()
+    sources = {p.name for p in SKETCH.iterdir() if p.suffix in (".ino", ".c", ".cpp", ".h")}
+    assert sources == {"gimbal_servo.ino", "gimbal_fw.cpp", "fw_core.c", "fw_core.h"}
+    assert "int main(" not in (SKETCH / "fw_core.c").read_text()
+    main = (SKETCH / "gimbal_fw.cpp").read_text()
+    assert "void setup(void)" in main and "void loop(void)" in main   # the IDE's entry points
+    assert "#include <Arduino.h>" not in (SKETCH / "fw_core.h").read_text()
+    makefile = (FW / "Makefile").read_text()
+    assert "SKETCH := gimbal_servo" in makefile and "$(SKETCH)/$(SKETCH).ino" in makefile
 
 
 def test_avr_build_fits_atmega32u4(avr_builds: dict[str, Path], capsys):

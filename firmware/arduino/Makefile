@@ -2,6 +2,9 @@
 # gcc-avr, avr-libc and arduino-core-avr (the core's sources compiled directly; no IDE, no
 # arduino-mk, no downloads). Everything goes to build/.
 #
+# The sources are the Arduino IDE sketch folder gimbal_servo/ (gimbal_servo.ino, gimbal_fw.cpp,
+# fw_core.c/.h): the IDE and this Makefile build the same files.
+#
 #   make                  USB CDC firmware for the Micro: build/gimbal_fw.hex (prints size)
 #   make uart             USART1 variant for simavr: build/gimbal_fw_uart.elf
 #   make host-test        host builds of fw_core with gcc -Werror, ASan/UBSan: the vector
@@ -18,6 +21,7 @@
 # `make upload` is an alias of flash.
 
 BUILD := build
+SKETCH := gimbal_servo
 MCU := atmega32u4
 F_CPU := 16000000L
 
@@ -88,26 +92,33 @@ $(BUILD)/core.a: $(CORE_OBJ)
 	$(AVR_AR) rcs $@ $^
 
 # --- USB build ---
-$(BUILD)/usb/fw_core.o: fw_core.c fw_core.h
+$(BUILD)/usb/fw_core.o: $(SKETCH)/fw_core.c $(SKETCH)/fw_core.h
 	@mkdir -p $(@D)
 	$(AVR_CC) -c $(AVR_CFLAGS) $(OUR_WARN) $< -o $@
 
-$(BUILD)/usb/gimbal_fw.o: gimbal_fw.cpp fw_core.h
+$(BUILD)/usb/gimbal_fw.o: $(SKETCH)/gimbal_fw.cpp $(SKETCH)/fw_core.h
 	@mkdir -p $(@D)
 	$(AVR_CXX) -c $(AVR_CXXFLAGS) $(OUR_WARN) $(ARDUINO_DEFS) $(CORE_INC) $< -o $@
 
-$(BUILD)/gimbal_fw.elf: $(BUILD)/usb/gimbal_fw.o $(BUILD)/usb/fw_core.o $(BUILD)/core.a
-	$(AVR_CC) $(AVR_LDFLAGS) -o $@ $(BUILD)/usb/gimbal_fw.o $(BUILD)/usb/fw_core.o $(BUILD)/core.a -lm
+# The .ino as the IDE compiles it: C++ with Arduino.h included first (it holds no code).
+$(BUILD)/usb/$(SKETCH).ino.o: $(SKETCH)/$(SKETCH).ino
+	@mkdir -p $(@D)
+	$(AVR_CXX) -c -x c++ $(AVR_CXXFLAGS) $(OUR_WARN) $(ARDUINO_DEFS) $(CORE_INC) \
+	  -include Arduino.h $< -o $@
+
+USB_OBJ := $(BUILD)/usb/gimbal_fw.o $(BUILD)/usb/fw_core.o $(BUILD)/usb/$(SKETCH).ino.o
+$(BUILD)/gimbal_fw.elf: $(USB_OBJ) $(BUILD)/core.a
+	$(AVR_CC) $(AVR_LDFLAGS) -o $@ $(USB_OBJ) $(BUILD)/core.a -lm
 
 $(BUILD)/gimbal_fw.hex: $(BUILD)/gimbal_fw.elf
 	$(AVR_OBJCOPY) -O ihex -R .eeprom $< $@
 
 # --- UART build (simavr): no Arduino core ---
-$(BUILD)/uart/fw_core.o: fw_core.c fw_core.h
+$(BUILD)/uart/fw_core.o: $(SKETCH)/fw_core.c $(SKETCH)/fw_core.h
 	@mkdir -p $(@D)
 	$(AVR_CC) -c $(AVR_CFLAGS) $(OUR_WARN) $< -o $@
 
-$(BUILD)/uart/gimbal_fw.o: gimbal_fw.cpp fw_core.h
+$(BUILD)/uart/gimbal_fw.o: $(SKETCH)/gimbal_fw.cpp $(SKETCH)/fw_core.h
 	@mkdir -p $(@D)
 	$(AVR_CXX) -c $(AVR_CXXFLAGS) $(OUR_WARN) -DGIMBAL_UART $< -o $@
 
@@ -116,7 +127,7 @@ $(BUILD)/gimbal_fw_uart.elf: $(BUILD)/uart/gimbal_fw.o $(BUILD)/uart/fw_core.o
 
 # Test-only variant whose main loop hangs 600 ms after reset: the FIL test checks that the
 # watchdog resets it (and that the pulses stop). Never flash this one.
-$(BUILD)/hang/gimbal_fw.o: gimbal_fw.cpp fw_core.h
+$(BUILD)/hang/gimbal_fw.o: $(SKETCH)/gimbal_fw.cpp $(SKETCH)/fw_core.h
 	@mkdir -p $(@D)
 	$(AVR_CXX) -c $(AVR_CXXFLAGS) $(OUR_WARN) -DGIMBAL_UART -DGIMBAL_TEST_HANG_MS=600u $< -o $@
 
@@ -142,15 +153,15 @@ size-uart: $(BUILD)/gimbal_fw_uart.elf
 size: size-usb size-uart
 
 # --- host tests ---
-$(BUILD)/host_vectors: test/host_vectors.c fw_core.c fw_core.h
+$(BUILD)/host_vectors: test/host_vectors.c $(SKETCH)/fw_core.c $(SKETCH)/fw_core.h
 	@mkdir -p $(@D)
-	$(HOST_CC) -std=c99 -pedantic $(HOST_FLAGS) -o $@ test/host_vectors.c fw_core.c
+	$(HOST_CC) -std=c99 -pedantic $(HOST_FLAGS) -o $@ test/host_vectors.c $(SKETCH)/fw_core.c
 	@# the core must also be valid C++ (it is "plain C++ with no Arduino headers" for the IDE)
-	$(HOST_CXX) -x c++ -std=c++11 -Wall -Wextra -Werror -fsyntax-only fw_core.c
+	$(HOST_CXX) -x c++ -std=c++11 -Wall -Wextra -Werror -fsyntax-only $(SKETCH)/fw_core.c
 
-$(BUILD)/fuzz_core: test/fuzz_core.c fw_core.c fw_core.h
+$(BUILD)/fuzz_core: test/fuzz_core.c $(SKETCH)/fw_core.c $(SKETCH)/fw_core.h
 	@mkdir -p $(@D)
-	$(HOST_CC) -std=c99 -pedantic $(HOST_FLAGS) -o $@ test/fuzz_core.c fw_core.c
+	$(HOST_CC) -std=c99 -pedantic $(HOST_FLAGS) -o $@ test/fuzz_core.c $(SKETCH)/fw_core.c
 
 host-test: $(BUILD)/host_vectors $(BUILD)/fuzz_core
 

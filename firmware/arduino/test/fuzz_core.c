@@ -20,7 +20,7 @@
 #include <stdlib.h>
 #include <string.h>
 
-#include "../fw_core.h"
+#include "../gimbal_servo/fw_core.h"
 
 #define EEPROM_SIZE 1024u
 

@@ -25,7 +25,7 @@
 #include <stdlib.h>
 #include <string.h>
 
-#include "../fw_core.h"
+#include "../gimbal_servo/fw_core.h"
 
 #define EEPROM_SIZE 1024u /* ATmega32U4 */
 
