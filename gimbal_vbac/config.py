@@ -520,6 +520,10 @@ class SimConfig:
     servo_lag_s: float = opt(0.02, "First-order lag of the simulated servos.", unit="s", ge=0, le=1)
     servo_quantum_us: float = opt(0.5, "Pulse quantisation of the simulated servos.", unit="us",
                                   ge=0, le=100)
+    servo_deadband_us: float = opt(0.5, "Deadband of the simulated servos: a new pulse within "
+                                        "this of the pulse a servo is settling to does not "
+                                        "move it (as hobby servos behave); 0 = none.",
+                                   unit="us", ge=0, le=50)
     realtime: bool = opt(False, "Pace the simulation with the wall clock (for demos and the UI).")
     processing_ms: float = opt(1.5, "Processing time of a frame on the virtual clock (capture "
                                     "to serial write; the wall-clock time is not used, so runs "

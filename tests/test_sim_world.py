@@ -457,7 +457,7 @@ def test_builtin_texture_has_corners_in_the_centre(world):
 
 
 def test_servo_speed_limit_lag_and_quantum():
-    cfg = sim_cfg(servo_lag_s=0.02, servo_quantum_us=0.5)
+    cfg = sim_cfg(servo_lag_s=0.02, servo_quantum_us=0.5, servo_deadband_us=0.0)
     s = ServoModel(cfg)
     np.testing.assert_allclose(np.degrees(s.q_rad), [0, 90, 0])
     s.command_angles(np.radians([60.0, 90.0, 0.5]))
@@ -475,6 +475,38 @@ def test_servo_speed_limit_lag_and_quantum():
     s.command(np.array([1500.2, 1500.3, 9999.0]))
     np.testing.assert_allclose(s.pulse_us, [1500.0, 1500.5, 2400.0])
     np.testing.assert_allclose(np.degrees(s.target_rad), [0.0, 90.05, 90.0], atol=1e-12)
+
+
+def test_servo_deadband():
+    cfg = sim_cfg(servo_lag_s=0.02, servo_quantum_us=0.5)
+    assert cfg.sim.servo_deadband_us == 0.5                       # the default
+    s = ServoModel(cfg)
+    np.testing.assert_allclose(s.pulse_us, [1500.0, 1500.0, 1500.0])
+    # +0.5, -0.5 us: within the (inclusive) deadband, no move; +1 us moves (0.1 deg).
+    s.command(np.array([1500.5, 1499.5, 1501.0]))
+    np.testing.assert_array_equal(s.commanded_us, [1500.5, 1499.5, 1501.0])
+    np.testing.assert_array_equal(s.pulse_us, [1500.0, 1500.0, 1501.0])
+    q = np.degrees(s.step(0.5))
+    assert q[0] == 0.0 and q[1] == 90.0                           # exactly still
+    assert q[2] == pytest.approx(0.1 * (1 - math.exp(-0.5 / 0.02)), abs=1e-12)
+    # Compared with the pulse it settles to, not the last command: a creep of 0.5 us steps
+    # stays put until it is 1 us away, then moves all at once.
+    s.command(np.array([1500.5, 1500.0, 1501.0]))
+    np.testing.assert_array_equal(s.pulse_us, [1500.0, 1500.0, 1501.0])
+    s.command(np.array([1501.0, 1500.0, 1500.5]))                  # roll: back by 0.5: kept
+    np.testing.assert_array_equal(s.pulse_us, [1501.0, 1500.0, 1501.0])
+    np.testing.assert_allclose(np.degrees(s.target_rad), [0.1, 90.0, 0.1], atol=1e-12)
+    # Rounded first: 1500.7 quantises to 1500.5, within the band of 1501.
+    s.command(np.array([1500.7, 1500.74, 1500.76]))
+    np.testing.assert_array_equal(s.pulse_us, [1501.0, 1500.0, 1501.0])
+    # deadband 0: every quantum counts.
+    z = ServoModel(sim_cfg(servo_deadband_us=0.0))
+    z.command(np.array([1500.5, 1499.5, 1500.0]))
+    np.testing.assert_array_equal(z.pulse_us, [1500.5, 1499.5, 1500.0])
+    # a wider band (2 us)
+    w = ServoModel(sim_cfg(servo_deadband_us=2.0))
+    w.command(np.array([1502.0, 1497.5, 1502.5]))
+    np.testing.assert_array_equal(w.pulse_us, [1500.0, 1497.5, 1502.5])
 
 
 def test_servo_integration_is_exact_and_q_at_predicts():

@@ -4,9 +4,13 @@ Per servo, in this order:
 
 1. the commanded pulse (us) is clamped to [min_pulse_us, max_pulse_us] and rounded to the
    nearest multiple of ``sim.servo_quantum_us`` (the firmware's Timer1 resolution, 0.5 us);
-2. the target angle is ``servo_map.pulse_us_to_angle`` of that pulse with the servo's
+2. deadband, as hobby servos behave: a new pulse within ``sim.servo_deadband_us`` (inclusive)
+   of the pulse the servo is currently settling to does not move it -- the servo keeps
+   settling to its old pulse. The comparison is against that settling pulse, not the last
+   command, so small steps that add up beyond the deadband do move it (all at once);
+3. the target angle is ``servo_map.pulse_us_to_angle`` of the settling pulse with the servo's
    calibration (so a 0.5 us quantum is 0.05 deg at 10 us/deg);
-3. the true angle follows the target as a first-order lag with time constant
+4. the true angle follows the target as a first-order lag with time constant
    ``sim.servo_lag_s`` whose rate is saturated at the servo's ``max_speed_deg_s``::
 
        dq/dt = clip((q_target - q) / tau, -v_max, +v_max)
@@ -65,7 +69,9 @@ class ServoModel:
     """Three servos driven by pulse commands; deterministic, closed-form in time.
 
     ``cfg``: the whole config (servos, sim.servo_lag_s, sim.servo_quantum_us,
-    kinematics.home_deg for the initial angles). ``t_s``: the model's current time.
+    sim.servo_deadband_us, kinematics.home_deg for the initial angles). ``t_s``: the model's
+    current time. ``pulse_us`` is the pulse each servo settles to (after clamping,
+    quantisation and the deadband), ``commanded_us`` the last command (clamped, quantised).
     """
 
     HISTORY = 512  # past (t, q) kept for q_at() of recent past times
@@ -74,12 +80,14 @@ class ServoModel:
         self.cal = servo_arrays(cfg.servos)
         self.tau_s = float(cfg.sim.servo_lag_s)
         self.quantum_us = float(cfg.sim.servo_quantum_us)
+        self.deadband_us = float(cfg.sim.servo_deadband_us)
         self.v_max = np.radians(self.cal["max_speed_deg_s"])
         q0 = np.radians(cfg.kinematics.home_deg) if q0_rad is None else np.asarray(q0_rad, float)
         self.t_s = float(t0_s)
         self._q = q0.astype(float).copy()
         self._qd = np.zeros(3)
         self.pulse_us = self.quantize(angle_to_pulse_us(self._q, self.cal)[0])
+        self.commanded_us = self.pulse_us.copy()
         self._target = pulse_us_to_angle(self.pulse_us, self.cal)
         self._hist: deque[tuple[float, np.ndarray]] = deque(maxlen=self.HISTORY)
         self._hist.append((self.t_s, self._q.copy()))
@@ -97,7 +105,11 @@ class ServoModel:
         p = np.asarray(pulse_us, float)
         if p.shape != (3,) or not np.all(np.isfinite(p)):
             raise ValueError(f"pulse_us must be 3 finite numbers, got {pulse_us!r}")
-        self.pulse_us = self.quantize(p)
+        self.commanded_us = self.quantize(p)
+        # Deadband: a change within deadband_us of the settling pulse does not move the servo
+        # (1e-9 us: quantised pulses are exact binary fractions, the band is inclusive).
+        moves = np.abs(self.commanded_us - self.pulse_us) > self.deadband_us + 1e-9
+        self.pulse_us = np.where(moves, self.commanded_us, self.pulse_us)
         self._target = pulse_us_to_angle(self.pulse_us, self.cal)
         _, self._qd = lag_rate_limited(self._q, self._target, self.tau_s, self.v_max, 0.0)
 
