@@ -66,8 +66,12 @@ MAX_CLIENT_NAME_CHARS = 64
 MAX_TOKEN_CHARS = 256
 VIEW_NAME_RE = re.compile(r"^[A-Za-z0-9_.-]{1,32}$")
 GAIN_KEYS = ("lambda0", "lambda_inf", "slope")
-NO_ARG_KINDS = frozenset(k for k in CommandKind if k not in (CommandKind.SET_GAINS,
-                                                                CommandKind.SAVE_VIEW))
+MODE_NAMES = ("hold", "centre", "slew", "dct")
+NAME_ARG_KINDS = frozenset((CommandKind.SAVE_VIEW, CommandKind.GOTO_VIEW, CommandKind.DELETE_VIEW))
+# rect_px coordinates: capture pixels; a generous bound (any real capture size is far below)
+RECT_PX_MAX = 100_000
+NO_ARG_KINDS = frozenset(k for k in CommandKind if k not in (
+    CommandKind.SET_GAINS, CommandKind.SET_MODE, CommandKind.SELECT_TARGET) and k not in NAME_ARG_KINDS)
 
 
 class ProtocolError(Exception):
@@ -191,17 +195,51 @@ def _validate_args(kind: CommandKind, args: Any) -> dict[str, Any]:
     if kind is CommandKind.SET_GAINS:
         g = validate_gains(args)
         return {k: getattr(g, k) for k in GAIN_KEYS}
-    if kind is CommandKind.SAVE_VIEW:
+    if kind in NAME_ARG_KINDS:
         for k in args:
             if k != "name":
                 raise _unknown_key(k, ("name",), "args.")
         name = args.get("name")
         if name is None:
             raise ProtocolError("args.name", "missing required key")
-        if not isinstance(name, str) or not VIEW_NAME_RE.match(name):
+        if not isinstance(name, str) or not VIEW_NAME_RE.match(name) or name[0] in ".-":
             raise ProtocolError("args.name", f"expected 1 to 32 characters of A-Z a-z 0-9 _ . -, "
+                                             f"starting with a letter, digit or _, "
                                              f"got {_got(name)}")
         return {"name": name}
+    if kind is CommandKind.SET_MODE:
+        for k in args:
+            if k != "mode":
+                raise _unknown_key(k, ("mode",), "args.")
+        if "mode" not in args:
+            raise ProtocolError("args.mode", f"missing required key (one of {_quote_list(MODE_NAMES)})")
+        mode = args["mode"]
+        if not isinstance(mode, str) or mode not in MODE_NAMES:
+            close = difflib.get_close_matches(str(mode), MODE_NAMES, n=1, cutoff=0.5)
+            hint = f"; did you mean '{close[0]}'?" if close else ""
+            raise ProtocolError("args.mode", f"expected one of {_quote_list(MODE_NAMES)}, "
+                                             f"got {_got(mode)}{hint}")
+        return {"mode": mode}
+    if kind is CommandKind.SELECT_TARGET:
+        for k in args:
+            if k != "rect_px":
+                raise _unknown_key(k, ("rect_px",), "args.")
+        rect = args.get("rect_px")
+        if rect is None:
+            return {}                                   # the whole feature cluster
+        if not isinstance(rect, list) or len(rect) != 4:
+            raise ProtocolError("args.rect_px", f"expected [x0, y0, x1, y1] (capture pixels), "
+                                                f"got {_got(rect)}")
+        for i, v in enumerate(rect):
+            if not _is_number(v) or not math.isfinite(v) or not -RECT_PX_MAX <= v <= RECT_PX_MAX:
+                raise ProtocolError(f"args.rect_px[{i}]", f"expected a finite number of pixels, "
+                                                          f"got {_got(v)}")
+        x0, y0, x1, y1 = (float(v) for v in rect)
+        if not x1 > x0:
+            raise ProtocolError("args.rect_px", f"expected x0 < x1, got x0 = {x0:g}, x1 = {x1:g}")
+        if not y1 > y0:
+            raise ProtocolError("args.rect_px", f"expected y0 < y1, got y0 = {y0:g}, y1 = {y1:g}")
+        return {"rect_px": (x0, y0, x1, y1)}
     raise AssertionError(kind)  # every kind is handled above
 
 
@@ -467,8 +505,11 @@ class _Connection(asyncio.Protocol):
             except Exception as exc:  # the controller's bug, reported to the operator
                 log.exception("control socket: controller raised on %s", cmd.kind.value)
                 res = CommandResult(False, f"controller error: {exc}")
-            self.send({"type": "result", "id": req_id, "kind": cmd.kind.value, "ok": res.ok,
-                       "message": res.message})
+            reply = {"type": "result", "id": req_id, "kind": cmd.kind.value, "ok": res.ok,
+                     "message": res.message}
+            if getattr(res, "data", None) is not None:
+                reply["data"] = res.data
+            self.send(reply)
 
     def _auth_failed(self) -> None:
         self.server.stats.auth_failures += 1
@@ -790,7 +831,9 @@ class ControlClient:
         except (ConnectionError, asyncio.TimeoutError) as exc:
             return CommandResult(False, str(exc) or "controller did not answer")
         if reply.get("type") == "result":
-            return CommandResult(bool(reply.get("ok")), str(reply.get("message", "")))
+            data = reply.get("data")
+            return CommandResult(bool(reply.get("ok")), str(reply.get("message", "")),
+                                 data if isinstance(data, dict) else None)
         field = reply.get("field")
         msg = str(reply.get("message", "error"))
         return CommandResult(False, f"{field}: {msg}" if field else msg)

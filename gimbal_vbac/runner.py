@@ -34,6 +34,11 @@ log = logging.getLogger(__name__)
 
 EXIT_OK, EXIT_FAILURE, EXIT_USAGE = 0, 1, 2
 PROFILES = ("still", "steps", "sine", "handheld")
+MODES = ("hold", "centre", "slew", "dct")
+# --slew-yaw-deg: the start view is saved this long after the first lock, and the slew back
+# starts this long after the pointing-away move ended (servos settled).
+SLEW_SAVE_AFTER_LOCK_S = 0.3
+SLEW_START_AFTER_MOVE_S = 0.3
 
 
 class UsageError(Exception):
@@ -50,6 +55,19 @@ def _positive_float(name: str):
             raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}") from None
         if not (math.isfinite(v) and v > 0):
             raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}")
+        return v
+    parse.__name__ = name
+    return parse
+
+
+def _float(name: str):
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number of degrees, got {text!r}") from None
+        if not math.isfinite(v):
+            raise argparse.ArgumentTypeError(f"expected a finite number of degrees, got {text!r}")
         return v
     parse.__name__ = name
     return parse
@@ -93,7 +111,7 @@ class SimResult:
 
 def sim_config(cfg: Config, *, duration_s: float | None = None, scene: str | None = None,
                motion: str | None = None, seed: int | None = None, law: str | None = None,
-               realtime: bool | None = None) -> Config:
+               realtime: bool | None = None, mode: str | None = None) -> Config:
     """Apply the sim CLI overrides (already validated) to a config."""
     if duration_s is not None:
         cfg = replace_in(cfg, "sim.duration_s", float(duration_s))
@@ -107,7 +125,27 @@ def sim_config(cfg: Config, *, duration_s: float | None = None, scene: str | Non
         cfg = replace_in(cfg, "control.law", law)
     if realtime is not None:
         cfg = replace_in(cfg, "sim.realtime", bool(realtime))
+    if mode is not None:
+        cfg = replace_in(cfg, "control.mode", mode)
     return cfg
+
+
+def _ray_to_walls(o: np.ndarray, d: np.ndarray, D: float) -> np.ndarray:
+    """First intersection of rays o + t d (d: (N, 3)) with the scene cube |x|_inf = D."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(d > 0, (D - o) / d, np.where(d < 0, (-D - o) / d, np.inf))
+    return o + d * t.min(1, keepdims=True)
+
+
+def _start_offset(source, cfg: Config, q0: np.ndarray) -> None:
+    """Start the simulated servos and firmware at joint angles q0 (rad) instead of home."""
+    from .servo_map import angle_to_pulse_us, servo_arrays
+    from .sim.servos import ServoModel
+    source.servos = ServoModel(cfg, 0.0, q0)
+    pulse_us, _ = angle_to_pulse_us(q0, servo_arrays(cfg.servos))
+    ticks = [int(round(2.0 * float(p))) for p in pulse_us]       # 0.5 us ticks
+    source.fw._pulses = list(ticks)
+    source.fw._targets = list(ticks)
 
 
 def make_world(cfg: Config):
@@ -124,8 +162,27 @@ def make_world(cfg: Config):
 
 
 async def simulate(cfg: Config, *, faults=None, record_dir: str | None = None,
-                   config_path: str | None = None, world=None, server=None) -> SimResult:
-    """Run the closed loop on the virtual clock (or the wall clock with sim.realtime)."""
+                   config_path: str | None = None, world=None, server=None,
+                   initial_offset_deg: float | None = None,
+                   slew_yaw_deg: float | None = None) -> SimResult:
+    """Run the closed loop on the virtual clock (or the wall clock with sim.realtime).
+
+    cfg.control.mode picks the mode (docs/modes.md). initial_offset_deg: the gimbal starts
+    that far off the reference pose (home) in yaw; the reference is the view at home (DCT
+    servos to it; every mode reports final_error_deg to it). slew_yaw_deg (slew mode): save
+    the start view after the first lock, point the joints away by that yaw, slew back.
+    Saved views go to a temporary directory.
+    """
+    import tempfile
+    from .kinematics import rotation_angle
+    from .modes import centre_report, dct_report, slew_report
+    mode = cfg.control.mode
+    if slew_yaw_deg is not None and mode != "slew":
+        raise UsageError(f"--slew-yaw-deg: needs --mode slew (mode is {mode!r})")
+    if (initial_offset_deg or slew_yaw_deg) and cfg.sim.realtime:
+        raise UsageError("--initial-offset-deg/--slew-yaw-deg: not with --realtime")
+    views_dir = tempfile.TemporaryDirectory(prefix="gimbal-vbac-views-")
+    cfg = replace_in(cfg, "modes.views.directory", views_dir.name)
     from .app import STATE_NAMES, Controller
     from .sim.harness import RealtimeSimTarget, VirtualSimSource
     from .sim.metrics import PointingErrorLog
@@ -160,23 +217,75 @@ async def simulate(cfg: Config, *, faults=None, record_dir: str | None = None,
         link = SerialLink(replace_in(cfg, "serial.port", source.pty.path).serial, cfg.servos,
                           clock=clock)
         source.link = link
-        exposure_q = source.servos.q_at
+        q_home = np.radians(cfg.kinematics.home_deg)
+        if initial_offset_deg:
+            _start_offset(source, cfg, q_home + np.radians([initial_offset_deg, 0.0, 0.0]))
+        exposure_q = lambda t: source.servos.q_at(t)  # noqa: E731  (servos may be replaced)
         to_sim = lambda t: t  # noqa: E731
 
     controller = None
+    q_home = np.radians(cfg.kinematics.home_deg)
+    # mode ground truth
+    mt: dict[str, Any] = dict(ref_err=[], dct_err=[], slew_t=[], slew_R=[], centre_px=[],
+                              R_goal=None, t_slew=None, X_target=None, stage="wait_lock",
+                              t_stage=None, t_target=None)
+
+    def mode_hook(t_exp, q, R_wc):
+        c = controller
+        if initial_offset_deg is not None or mode == "dct":
+            R_ref = world.camera_rotation(t_exp, q_home)
+            e = math.degrees(rotation_angle(R_ref.T @ R_wc))
+            mt["ref_err"].append(e)
+            if mode == "dct" and c._dct_active:
+                mt["dct_err"].append(e)
+        if mode == "centre" and c.selector.acquired:
+            if mt["X_target"] is None:
+                wMc = world.camera_pose(t_exp, q)
+                p = c.selector.last_point_norm
+                d = np.array([[p[0], p[1], 1.0]]) @ wMc[:3, :3].T
+                mt["X_target"] = _ray_to_walls(wMc[:3, 3], d, world.scene.half_size_m)
+                mt["t_target"] = t_exp
+                mt["point_px"] = camera_c.project(c.mode_controller("centre").point.reshape(1, 2))[0]
+            px, vis = world.project_points(mt["X_target"], t_exp, q)
+            mt["centre_px"].append((t_exp, float(np.hypot(*(px[0] - mt["point_px"])))
+                                    if vis[0] else math.nan))
+        if mode == "slew" and slew_yaw_deg is not None:
+            st = mt["stage"]
+            if st == "wait_lock" and c.state.value == "HOLD":
+                mt["stage"], mt["t_stage"] = "locked", t_exp
+            elif st == "locked" and t_exp - mt["t_stage"] >= SLEW_SAVE_AFTER_LOCK_S:
+                c.save_view("start")
+                mt["R_goal"] = R_wc
+                c.move_joints(c.core.q_cmd + np.radians([slew_yaw_deg, 0.0, 0.0]))
+                mt["stage"] = "moving"
+            elif st == "moving" and c.state.value == "IDLE":
+                mt["stage"], mt["t_stage"] = "moved", t_exp
+            elif st == "moved" and t_exp - mt["t_stage"] >= SLEW_START_AFTER_MOVE_S:
+                c.goto_view("start")
+                mt["stage"], mt["t_slew"] = "slewing", t_exp
+            if mt["t_slew"] is not None:
+                mt["slew_t"].append(t_exp)
+                mt["slew_R"].append(R_wc)
 
     def frame_hook(frame, res, rec):
         t_exp = to_sim(frame.t_capture_s) - world.latency_s
-        R_wc = world.camera_rotation(t_exp, exposure_q(t_exp))
+        q = exposure_q(t_exp)
+        R_wc = world.camera_rotation(t_exp, q)
+        if truth.R_ref is None and mode == "dct" and controller._dct_active:
+            truth.set_reference(world.camera_rotation(t_exp, q_home), t_exp)
         if truth.R_ref is None and controller.stats.locks > 0:
             truth.set_reference(R_wc, t_exp)
         if truth.R_ref is not None:
             truth.append(t_exp, R_wc)
-            from .kinematics import rotation_angle
             rec["true_error_deg"] = math.degrees(rotation_angle(R_wc @ truth.R_ref.T))
+        mode_hook(t_exp, q, R_wc)
 
     controller = Controller(cfg, source, link, clock, camera=camera, recorder=recorder,
                             frame_hook=frame_hook, config_path=config_path)
+    camera_c = controller.camera_capture
+    if mode == "dct" and initial_offset_deg:
+        # the reference: the view at the reference pose (on the board: the frame on entering)
+        controller.dct_reference = world.render(0.0, q_home, index=0)
     _signals(asyncio.get_running_loop(), controller)
     wall0 = time.perf_counter()
     srv_ctx = None
@@ -215,7 +324,30 @@ async def simulate(cfg: Config, *, faults=None, record_dir: str | None = None,
         "latency_ms_p95": float(np.percentile(lat, 95)) if lat.size else None,
         "setpoints_sent": link_stats.setpoints_sent,
         "final_state": controller.state.value,
+        "mode": mode,
     }
+    if initial_offset_deg is not None:
+        report["initial_offset_deg"] = float(initial_offset_deg)
+        report["final_error_deg"] = mt["ref_err"][-1] if mt["ref_err"] else None
+    if mode == "dct":
+        report.update(dct_report(mt["dct_err"], tolerance_deg=0.2))
+        report["dct_converged"] = bool(controller.mode_controller("dct").converged)
+    elif mode == "slew":
+        ctl = controller.mode_controller("slew")
+        if mt["t_slew"] is not None:
+            report.update(slew_report(mt["slew_t"], mt["slew_R"], mt["R_goal"], mt["t_slew"],
+                                      ctl.planned_time_s, tolerance_deg=0.1))
+            report["slew_phase"] = ctl.phase
+            report["slew_reason"] = ctl.reason
+        else:
+            report.update({"slew_time_s": None, "planned_time_s": None, "final_error_deg": None,
+                           "overshoot_deg": None, "slew_phase": ctl.phase,
+                           "slew_reason": "no slew (--slew-yaw-deg not given, or no lock)"})
+    elif mode == "centre":
+        t0 = mt["t_target"]
+        errs = [e for t, e in mt["centre_px"] if t0 is not None and t - t0 >= 0.5]
+        report.update(centre_report(errs))
+    views_dir.cleanup()
     if cfg.sim.realtime:
         report["wall_s"] = round(wall, 3)
     if record_dir:
@@ -260,7 +392,21 @@ def cmd_sim(args: argparse.Namespace) -> int:
     cfg = sim_config(cfg, duration_s=args.duration, scene=args.scene,
                      motion=None if args.motion is None else (args.motion if args.motion in PROFILES
                                                               else str(Path(args.motion).resolve())),
-                     seed=args.seed, law=args.law, realtime=True if args.realtime else None)
+                     seed=args.seed, law=args.law, realtime=True if args.realtime else None,
+                     mode=args.mode)
+    mode = cfg.control.mode
+    if args.slew_yaw_deg is not None:
+        if mode != "slew":
+            raise UsageError(f"--slew-yaw-deg: needs --mode slew (mode is {mode!r})")
+        if not (math.isfinite(args.slew_yaw_deg) and 0 < abs(args.slew_yaw_deg) <= 90):
+            raise UsageError(f"--slew-yaw-deg: expected a yaw in [-90, 90] deg other than 0, "
+                             f"got {args.slew_yaw_deg:g}")
+    if args.initial_offset_deg is not None and not (
+            math.isfinite(args.initial_offset_deg) and abs(args.initial_offset_deg) <= 30):
+        raise UsageError(f"--initial-offset-deg: expected an offset in [-30, 30] deg, "
+                         f"got {args.initial_offset_deg:g}")
+    if (args.slew_yaw_deg is not None or args.initial_offset_deg is not None) and args.realtime:
+        raise UsageError("--slew-yaw-deg/--initial-offset-deg: not with --realtime")
     world = make_world(cfg)
     if args.report:
         rp = Path(args.report)
@@ -270,7 +416,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
     if args.tui:
         server = _tui_server(cfg, args.config)
     res = asyncio.run(simulate(cfg, record_dir=args.record, config_path=args.config, world=world,
-                               server=server))
+                               server=server, initial_offset_deg=args.initial_offset_deg,
+                               slew_yaw_deg=args.slew_yaw_deg))
     print(_summary_text(res.report, res.wall_s))
     if args.report:
         atomic_write_text(args.report, json.dumps(res.report, indent=2) + "\n")
@@ -373,6 +520,15 @@ def add_cli(sub) -> None:
     p.add_argument("--seed", type=_seed, help="seed of the motion and sensor noise")
     p.add_argument("--law", choices=("proportional", "feedforward", "pid"),
                    help="control law (default control.law)")
+    p.add_argument("--mode", choices=MODES,
+                   help="control mode (default control.mode; docs/modes.md)")
+    p.add_argument("--slew-yaw-deg", type=_float("slew-yaw-deg"), metavar="D",
+                   help="slew mode: save the start view, point the gimbal away by D deg of yaw, "
+                        "slew back (report: slew_time_s, planned_time_s, final_error_deg, "
+                        "overshoot_deg)")
+    p.add_argument("--initial-offset-deg", type=_float("initial-offset-deg"), metavar="D",
+                   help="start the gimbal D deg (yaw) off the reference pose (home); the "
+                        "report's final_error_deg is to that pose (dct servos to its view)")
     p.add_argument("--realtime", action="store_true", help="run at wall-clock pace (demos, UI)")
     p.add_argument("--tui", action="store_true", help="with --realtime: attach the touchscreen UI")
     p.add_argument("--report", metavar="FILE.json", help="write the JSON report")

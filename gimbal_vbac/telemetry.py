@@ -74,6 +74,18 @@ class Telemetry:
     desired_px: np.ndarray | None = None              # (N, 2) float32 their desired positions
     preview: np.ndarray | None = None                 # small uint8 grey image (e.g. 80x60), or None
     message: str = ""                                 # last notable event, one line
+    # control modes (docs/modes.md)
+    mode: str = "hold"                                # hold | centre | slew | dct
+    mode_phase: str = ""                              # centre: tracking/lost/search; slew:
+    #                                                   point/match/track/done/failed; dct: servo/converged
+    mode_reason: str = ""                             # slew failure reason, one line
+    target_box: tuple[float, float, float, float] | None = None   # centre target, processing px
+    capture_size: tuple[int, int] = (0, 0)            # (width, height) of the capture frames
+    views: tuple[str, ...] = ()                       # saved view names
+    slew_progress: float = math.nan                   # 0..1 along the planned slew
+    slew_planned_s: float = math.nan                  # planned slew duration
+    dct_iterations: int = 0
+    dct_converged: bool = False
 
     def to_json(self, *, with_points: bool = True, with_preview: bool = False) -> dict[str, Any]:
         """JSON-able dict (arrays as nested lists, rounded to keep socket lines short)."""
@@ -89,6 +101,11 @@ class Telemetry:
             "at_limit": list(self.at_limit), "gains": list(self.gains), "law": self.law,
             "link": {k: (_r(v, 3) if isinstance(v, float) else v) for k, v in vars(self.link).items()},
             "image_size": list(self.image_size), "message": self.message,
+            "mode": self.mode, "mode_phase": self.mode_phase, "mode_reason": self.mode_reason,
+            "target_box": None if self.target_box is None else [_r(v, 1) for v in self.target_box],
+            "capture_size": list(self.capture_size), "views": list(self.views),
+            "slew_progress": _r(self.slew_progress, 3), "slew_planned_s": _r(self.slew_planned_s, 3),
+            "dct_iterations": self.dct_iterations, "dct_converged": self.dct_converged,
         }
         if with_points:
             out["points_px"] = _pts(self.points_px)
@@ -122,6 +139,14 @@ class Telemetry:
             image_size=tuple(d["image_size"]),
             points_px=_arr(d.get("points_px")), desired_px=_arr(d.get("desired_px")),
             preview=preview, message=str(d.get("message", "")),
+            mode=str(d.get("mode", "hold")), mode_phase=str(d.get("mode_phase", "")),
+            mode_reason=str(d.get("mode_reason", "")),
+            target_box=tuple(map(float, d["target_box"])) if d.get("target_box") else None,
+            capture_size=tuple(d.get("capture_size", (0, 0))),
+            views=tuple(map(str, d.get("views", ()))),
+            slew_progress=_f(d.get("slew_progress")), slew_planned_s=_f(d.get("slew_planned_s")),
+            dct_iterations=int(d.get("dct_iterations", 0)),
+            dct_converged=bool(d.get("dct_converged", False)),
         )
 
 
@@ -150,7 +175,12 @@ class CommandKind(str, enum.Enum):
     ENABLE = "enable"          # servo pulses on
     DISABLE = "disable"        # servo pulses off (limp)
     SET_GAINS = "set_gains"    # args: lambda0, lambda_inf, slope (1/s)
-    SAVE_VIEW = "save_view"    # args: name
+    SAVE_VIEW = "save_view"    # args: name (saved views, modes.views.directory)
+    GOTO_VIEW = "goto_view"    # args: name: slew to a saved view (switches to the slew mode)
+    LIST_VIEWS = "list_views"  # result data: {"views": [names]}
+    DELETE_VIEW = "delete_view"  # args: name
+    SET_MODE = "set_mode"      # args: mode (hold | centre | slew | dct)
+    SELECT_TARGET = "select_target"  # args: rect_px [x0, y0, x1, y1] capture px (optional)
     STOP = "stop"              # shut the controller down cleanly
 
 
@@ -164,6 +194,7 @@ class Command:
 class CommandResult:
     ok: bool
     message: str = ""
+    data: dict[str, Any] | None = None     # command-specific result (list_views: views)
 
 
 class ControllerHandle(Protocol):

@@ -118,8 +118,12 @@ async def test_pump_streams_telemetry_and_unsubscribe_stops_it(server):
 
 async def test_every_command_reaches_the_controller(server, fake):
     c = await ControlClient.connect(server.path)
-    cmds = [Command(k) for k in CommandKind if k not in (CommandKind.SET_GAINS,
-                                                         CommandKind.SAVE_VIEW)]
+    with_args = {CommandKind.SET_MODE: {"mode": "centre"},
+                 CommandKind.SELECT_TARGET: {"rect_px": [10, 20, 90, 100]},
+                 CommandKind.GOTO_VIEW: {"name": "door-1"},
+                 CommandKind.DELETE_VIEW: {"name": "door-1"}}
+    cmds = [Command(k, with_args.get(k, {})) for k in CommandKind
+            if k not in (CommandKind.SET_GAINS, CommandKind.SAVE_VIEW)]
     cmds += [Command(CommandKind.SET_GAINS, {"lambda0": 8, "lambda_inf": 2.5, "slope": 30}),
              Command(CommandKind.SAVE_VIEW, {"name": "door-1"})]
     for cmd in cmds:
@@ -164,6 +168,24 @@ BAD = [
     (cmd("set_gains", lambda0=1, lambda_inf=1, slope=1, lamda0=2), "args.lamda0", "did you mean 'lambda0'"),
     (cmd("save_view", name="a b"), "args.name", "expected 1 to 32 characters"),
     (cmd("save_view"), "args.name", "missing required key"),
+    (cmd("save_view", name="-x"), "args.name", "starting with a letter"),
+    (cmd("goto_view"), "args.name", "missing required key"),
+    (cmd("goto_view", name=7), "args.name", "got 7"),
+    (cmd("delete_view", name="../x"), "args.name", "expected 1 to 32 characters"),
+    (cmd("delete_view", name="a", force=True), "args.force", "unknown key"),
+    (cmd("list_views", name="a"), "args.name", "'list_views' takes none"),
+    (cmd("set_mode"), "args.mode", "missing required key"),
+    (cmd("set_mode", mode="center"), "args.mode", "did you mean 'centre'"),
+    (cmd("set_mode", mode=3), "args.mode", "expected one of"),
+    (cmd("set_mode", mode="dct", gain=2), "args.gain", "unknown key"),
+    (cmd("select_target", rect_px=[1, 2, 3]), "args.rect_px", "expected [x0, y0, x1, y1]"),
+    (cmd("select_target", rect_px="all"), "args.rect_px", "expected [x0, y0, x1, y1]"),
+    (cmd("select_target", rect_px=[0, 0, "a", 4]), "args.rect_px[2]", "expected a finite number"),
+    (cmd("select_target", rect_px=[0, 0, True, 4]), "args.rect_px[2]", "expected a finite number"),
+    (cmd("select_target", rect_px=[0, 0, 1e9, 4]), "args.rect_px[2]", "expected a finite number"),
+    (cmd("select_target", rect_px=[50, 0, 10, 4]), "args.rect_px", "expected x0 < x1"),
+    (cmd("select_target", rect_px=[0, 9, 10, 4]), "args.rect_px", "expected y0 < y1"),
+    (cmd("select_target", box=[0, 0, 1, 1]), "args.box", "unknown key"),
 ]
 
 
@@ -183,6 +205,17 @@ async def test_bad_requests_get_an_error_naming_the_field_and_the_connection_sur
     assert fake.commands == []                  # nothing invalid reached the controller
     assert server.stats.errors_sent == len(BAD)
     raw.close()
+
+
+def test_mode_command_args_are_normalised():
+    _, req = parse_request('{"v":1,"type":"command","kind":"select_target","args":{"rect_px":[1,2,30.5,40]}}')
+    assert req.command.args == {"rect_px": (1.0, 2.0, 30.5, 40.0)}
+    _, req = parse_request('{"v":1,"type":"command","kind":"select_target"}')
+    assert req.command.args == {}
+    _, req = parse_request('{"v":1,"type":"command","kind":"set_mode","args":{"mode":"slew"}}')
+    assert req.command.args == {"mode": "slew"}
+    _, req = parse_request('{"v":1,"type":"command","kind":"goto_view","args":{"name":"door.2"}}')
+    assert req.command.args == {"name": "door.2"}
 
 
 def test_parse_request_is_pure():

@@ -1,0 +1,104 @@
+"""The control modes through the real sim path (runner.simulate: the Controller app, the
+simulated firmware behind a pty, the virtual clock), with the mode fields of the report from
+ground truth (docs/modes.md)."""
+
+import asyncio
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import pytest
+
+from gimbal_vbac.config import SIM_CONFIG, load_config
+from gimbal_vbac.runner import simulate, sim_config
+
+from test_modes_dct import low_texture_scene
+
+REPO = Path(__file__).resolve().parents[1]
+CFG = load_config(SIM_CONFIG)
+
+
+def run(mode, duration_s, motion="still", scene=None, **kw):
+    cfg = sim_config(CFG, duration_s=duration_s, motion=motion, seed=1, mode=mode, scene=scene)
+    return asyncio.run(simulate(cfg, **kw))
+
+
+@pytest.fixture(scope="module")
+def scene_png(tmp_path_factory):
+    p = tmp_path_factory.mktemp("scene") / "low_texture.png"
+    cv2.imwrite(str(p), low_texture_scene())
+    return str(p)
+
+
+def test_slew_40deg_back_to_the_saved_view(capsys):
+    res = run("slew", 4.0, slew_yaw_deg=40.0)
+    rep = res.report
+    with capsys.disabled():
+        print(f"\n  sim slew 40 deg: slew_time_s {rep['slew_time_s']:.3f}, planned_time_s "
+              f"{rep['planned_time_s']:.3f}, final_error_deg {rep['final_error_deg']:.4f}, "
+              f"overshoot_deg {rep['overshoot_deg']:.4f}, phase {rep['slew_phase']}")
+    assert rep["mode"] == "slew" and rep["slew_phase"] == "done", rep["slew_reason"]
+    assert abs(rep["slew_time_s"] - rep["planned_time_s"]) <= 0.1 * rep["planned_time_s"]
+    assert rep["final_error_deg"] < 0.1
+    assert rep["overshoot_deg"] < 1.0
+    ev = [e for _, e, _ in res.controller.mode_log]
+    assert ev == ["save_view", "goto_view", "slew_done"]
+    assert rep["final_state"] == "HOLD"       # relocked on the view reached
+
+
+def test_dct_converges_on_a_low_texture_scene_where_hold_cannot(scene_png, capsys):
+    dct = run("dct", 3.0, scene=scene_png, initial_offset_deg=5.0).report
+    hold = run("hold", 2.0, scene=scene_png, initial_offset_deg=5.0).report
+    with capsys.disabled():
+        print(f"\n  sim dct from 5 deg: final_error_deg {dct['final_error_deg']:.4f}, iterations "
+              f"{dct['iterations']}; hold: final_error_deg {hold['final_error_deg']:.3f}, "
+              f"final state {hold['final_state']}")
+    assert dct["mode"] == "dct" and dct["final_state"] == "HOLD"
+    assert dct["final_error_deg"] < 0.2
+    assert dct["iterations"] is not None and dct["iterations"] <= 60
+    assert dct["dct_converged"]
+    # the point pipeline cannot lock (3 corners): the gimbal stays 5 deg off
+    assert hold["final_state"] == "ACQUIRE" and hold["t_first_lock_s"] is None
+    assert hold["final_error_deg"] > 4.5
+
+
+def test_centre_reports_a_finite_error(capsys):
+    rep = run("centre", 2.5).report
+    with capsys.disabled():
+        print(f"\n  sim centre (still base): centre_error_px_rms {rep['centre_error_px_rms']:.3f}")
+    assert rep["mode"] == "centre"
+    assert rep["centre_error_px_rms"] is not None and math.isfinite(rep["centre_error_px_rms"])
+    assert rep["centre_error_px_rms"] < 2.0
+
+
+def _cli(*args):
+    return subprocess.run([sys.executable, "-m", "gimbal_vbac", "sim", *args],
+                          capture_output=True, text=True, cwd=REPO)
+
+
+def test_cli_mode_report(tmp_path):
+    rp = tmp_path / "r.json"
+    r = _cli("--mode", "centre", "--motion", "still", "--duration", "1.5", "--quiet",
+             "--report", str(rp))
+    assert r.returncode == 0, r.stderr
+    rep = json.loads(rp.read_text())
+    assert rep["mode"] == "centre" and "centre_error_px_rms" in rep
+
+
+@pytest.mark.parametrize("args, fragment", [
+    (["--mode", "orbit"], "--mode: invalid choice: 'orbit'"),
+    (["--slew-yaw-deg", "40"], "--slew-yaw-deg: needs --mode slew"),
+    (["--mode", "slew", "--slew-yaw-deg", "x"], "--slew-yaw-deg: expected a number of degrees"),
+    (["--mode", "slew", "--slew-yaw-deg", "400"], "--slew-yaw-deg: expected a yaw in [-90, 90]"),
+    (["--mode", "slew", "--slew-yaw-deg", "0"], "--slew-yaw-deg: expected a yaw in [-90, 90]"),
+    (["--initial-offset-deg", "nan"], "--initial-offset-deg: expected a finite number"),
+    (["--initial-offset-deg", "45"], "--initial-offset-deg: expected an offset in [-30, 30]"),
+    (["--initial-offset-deg", "5", "--realtime"], "not with --realtime"),
+])
+def test_cli_bad_mode_flags(args, fragment):
+    r = _cli(*args)
+    assert r.returncode == 2, r.stderr
+    assert fragment in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
