@@ -44,6 +44,7 @@ from gimbal_vbac.config import SIM_CONFIG  # noqa: E402
 
 SCENARIOS = ("still", "steps", "sine", "handheld")
 LAWS = ("proportional", "feedforward", "pid")
+FLOOR_DEG = 1e-3      # plot floor: errors below (servo quantisation: exactly 0) drawn here
 LABEL = {"proportional": "proportional", "feedforward": "ours", "pid": "pid"}
 
 
@@ -90,9 +91,10 @@ def plot(results: dict, path: str) -> None:
         for law, color in zip(LAWS, ("tab:red", "tab:blue", "tab:green")):
             r = results[(sc, law)]
             rep = r["report"]
-            ax.plot(r["t_s"], r["error_deg"], color=color, lw=0.8,
+            ax.plot(r["t_s"], np.maximum(r["error_deg"], FLOOR_DEG), color=color, lw=0.8,
                     label=f"{LABEL[law]} (RMS {rep['rms_error_deg']:.3f} deg)")
         ax.set_yscale("log")
+        ax.set_ylim(bottom=FLOOR_DEG)
         ax.set_ylabel("error (deg)")
         ax.set_title(f"{sc}", fontsize=10)
         ax.legend(fontsize=7, loc="upper right")
