@@ -2,8 +2,8 @@
  * fw_core.h - protocol and servo state core of the gimbal_vbac servo firmware.
  *
  * Portable C99, no AVR or Arduino headers: the same file runs on the ATmega32U4 and in the
- * host tests (test/host_vectors.c), which replay tests/vectors/protocol_vectors.json and must
- * match the Python simulated target byte for byte. PROTOCOL.md is normative; section numbers
+ * host tests (../test/host_vectors.c), which replay tests/vectors/protocol_vectors.json and must
+ * match the Python simulated target byte for byte. ../PROTOCOL.md is normative; section numbers
  * in comments (§n) refer to it.
  *
  * Units: pulses and offsets in ticks of 0.5 us (Timer1 at 16 MHz / 8), speeds in ticks/s,
