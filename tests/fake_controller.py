@@ -61,7 +61,8 @@ def make_telemetry(state: State = State.HOLD, **over) -> Telemetry:
         q_deg=(-12.3, 98.6, 84.0), q_dot_deg_s=(1.25, -0.5, 0.0),
         joint_lower_deg=(-90.0, 15.0, -90.0), joint_upper_deg=(90.0, 165.0, 90.0),
         at_limit=(False, False, True), gains=(6.0, 3.0, 40.0), law="proportional", link=link,
-        image_size=(320, 240), points_px=None if fault else pts, desired_px=None if fault else des,
+        image_size=(320, 240), capture_size=(640, 480),
+        points_px=None if fault else pts, desired_px=None if fault else des,
         preview=fixed_preview(), message="serial link lost; retrying" if fault else "locked")
     return dataclasses.replace(base, **over)
 
@@ -92,6 +93,25 @@ class FakeController:
         elif cmd.kind in (CommandKind.ENABLE, CommandKind.DISABLE):
             s = dataclasses.replace(s, link=dataclasses.replace(
                 s.link, enabled=cmd.kind is CommandKind.ENABLE))
+        elif cmd.kind is CommandKind.SET_MODE:
+            s = dataclasses.replace(s, mode=cmd.args["mode"], mode_phase="")
+        elif cmd.kind is CommandKind.SELECT_TARGET:
+            box = cmd.args.get("rect_px")
+            if box is not None:       # capture px -> processing px for the overlay
+                kx = s.image_size[0] / s.capture_size[0] if s.capture_size[0] else 1.0
+                ky = s.image_size[1] / s.capture_size[1] if s.capture_size[1] else 1.0
+                box = (box[0] * kx, box[1] * ky, box[2] * kx, box[3] * ky)
+            s = dataclasses.replace(s, mode="centre", mode_phase="tracking", target_box=box)
+        elif cmd.kind is CommandKind.SAVE_VIEW:
+            s = dataclasses.replace(s, views=tuple(sorted(set(s.views) | {cmd.args["name"]})))
+        elif cmd.kind is CommandKind.DELETE_VIEW:
+            s = dataclasses.replace(s, views=tuple(v for v in s.views if v != cmd.args["name"]))
+        elif cmd.kind is CommandKind.GOTO_VIEW:
+            s = dataclasses.replace(s, mode="slew", mode_phase="point", slew_progress=0.0,
+                                    slew_planned_s=1.39)
+        elif cmd.kind is CommandKind.LIST_VIEWS:
+            self.snap = s
+            return CommandResult(True, f"{len(s.views)} views", {"views": list(s.views)})
         elif cmd.kind is CommandKind.SET_GAINS:
             s = dataclasses.replace(s, gains=(cmd.args["lambda0"], cmd.args["lambda_inf"],
                                               cmd.args["slope"]))

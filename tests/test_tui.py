@@ -379,3 +379,113 @@ def test_tui_subcommand_bad_config_exits_2(tmp_path, capsys):
     args = parser.parse_args(["tui", "--config", str(bad)])
     assert args.func(args) == 2
     assert "did you mean 'gain'?" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------------------ control modes
+
+
+@pytest.mark.parametrize("how", ["key", "button"])
+async def test_mode_selector_cycles_the_modes(how):
+    fake = FakeController(make_telemetry(State.HOLD))
+    app = GimbalApp(fake)
+    async with app.run_test(size=SIZE) as pilot:
+        await pilot.pause()
+        for _ in range(4):
+            if how == "key":
+                await pilot.press("m")
+            else:
+                assert await pilot.click("#mode")
+                await pilot.pause(0.25)      # past the button's press animation
+            await settle(pilot)
+        assert [c.args["mode"] for c in fake.commands] == ["centre", "slew", "dct", "hold"]
+        assert all(c.kind is CommandKind.SET_MODE for c in fake.commands)
+        assert "mode hold" in str(app.main_screen.query_one("#mode-info").render())
+
+
+async def test_tap_on_the_preview_selects_a_target_box_in_centre_mode():
+    from gimbal_vbac.tui.widgets import PreviewView
+    fake = FakeController(make_telemetry(State.HOLD))
+    app = GimbalApp(fake)
+    async with app.run_test(size=SIZE) as pilot:
+        await pilot.pause()
+        prev = app.main_screen.query_one(PreviewView)
+        w, h = prev.size.width, prev.size.height
+        assert await pilot.click("#preview", offset=(w // 2, h // 2))   # hold mode: a hint
+        await settle(pilot)
+        assert fake.commands == [] and "centre mode first" in app.main_screen.notice
+        await pilot.press("m")                          # -> centre
+        await settle(pilot)
+        p = prev.cell_to_image_px(w // 2, h // 2)
+        assert p is not None and abs(p[0] - 160) < 8 and abs(p[1] - 120) < 8
+        assert await pilot.click("#preview", offset=(w // 2, h // 2))
+        await settle(pilot)
+        cmd = fake.commands[-1]
+        assert cmd.kind is CommandKind.SELECT_TARGET
+        x0, y0, x1, y1 = cmd.args["rect_px"]              # capture px (640x480), 80 px box
+        assert x1 - x0 == pytest.approx(80) and y1 - y0 == pytest.approx(80)
+        assert abs((x0 + x1) / 2 - 320) < 16 and abs((y0 + y1) / 2 - 240) < 16
+        assert fake.snap.target_box is not None
+        assert "mode centre tracking" in str(app.main_screen.query_one("#mode-info").render())
+        await pilot.press("t")                          # the whole cluster
+        await settle(pilot)
+        assert fake.commands[-1] == Command(CommandKind.SELECT_TARGET)
+
+
+def test_target_box_is_drawn_on_the_preview():
+    from gimbal_vbac.tui.widgets import TARGET_RGB, render_preview_rgb
+    t = make_telemetry(State.HOLD, mode="centre", target_box=(100.0, 80.0, 220.0, 160.0),
+                       points_px=None, desired_px=None)
+    rgb = render_preview_rgb(t, 80, 60)                 # 4x smaller than 320x240
+    assert (rgb[20, 25:55] == TARGET_RGB).all() and (rgb[20:40, 25] == TARGET_RGB).all()
+    assert not (rgb[30, 40] == TARGET_RGB).all()
+
+
+def test_mode_text_shows_slew_progress_failure_and_dct_iterations():
+    from gimbal_vbac.tui.widgets import mode_text
+    assert mode_text(make_telemetry()) == ""
+    t = make_telemetry(mode="slew", mode_phase="track", slew_progress=0.625, slew_planned_s=1.387)
+    assert mode_text(t) == "mode slew track 62% plan 1.39 s"
+    t = make_telemetry(mode="slew", mode_phase="failed", mode_reason="saved view 'door' not found")
+    assert mode_text(t).endswith("failed — saved view 'door' not found")
+    t = make_telemetry(mode="dct", mode_phase="converged", dct_iterations=27, dct_converged=True)
+    assert mode_text(t) == "mode dct converged 27 it ✓"
+
+
+async def test_views_screen_saves_goes_to_and_deletes():
+    from gimbal_vbac.tui.screens import ViewsScreen
+    fake = FakeController(make_telemetry(State.HOLD, views=("door",)))
+    app = GimbalApp(fake)
+    async with app.run_test(size=SIZE) as pilot:
+        await pilot.pause()
+        await pilot.press("v")
+        await settle(pilot)
+        scr = app.screen
+        assert isinstance(scr, ViewsScreen)
+        assert fake.commands[-1] == Command(CommandKind.LIST_VIEWS)
+        assert scr.names == ["door"]
+        # a bad name never reaches the controller
+        scr.query_one("#view-name").value = "a b"
+        assert await pilot.click("#view-save")
+        await settle(pilot)
+        await pilot.pause(0.25)
+        assert "name: expected 1 to 32 characters" in scr.status_text
+        assert fake.commands[-1].kind is CommandKind.LIST_VIEWS
+        scr.query_one("#view-name").value = "window"
+        assert await pilot.click("#view-save")
+        await settle(pilot)
+        await pilot.pause(0.25)
+        assert fake.commands[-1] == Command(CommandKind.SAVE_VIEW, {"name": "window"})
+        assert scr.names == ["door", "window"]
+        scr.query_one("#views-list").highlighted = 0
+        assert await pilot.click("#view-delete")
+        await settle(pilot)
+        await pilot.pause(0.25)
+        assert fake.commands[-1] == Command(CommandKind.DELETE_VIEW, {"name": "door"})
+        assert scr.names == ["window"]
+        scr.query_one("#views-list").highlighted = 0
+        assert await pilot.click("#view-goto")
+        await settle(pilot)
+        await pilot.pause(0.25)
+        assert fake.commands[-1] == Command(CommandKind.GOTO_VIEW, {"name": "window"})
+        assert not isinstance(app.screen, ViewsScreen)     # back to watch the slew
+        assert "mode slew point 0%" in str(app.main_screen.query_one("#mode-info").render())

@@ -12,14 +12,14 @@ from textual.binding import Binding
 from textual.containers import Horizontal, Vertical
 from textual.reactive import reactive
 from textual.screen import ModalScreen, Screen
-from textual.widgets import Button, Footer, Input, Label, RichLog, Sparkline, Static
+from textual.widgets import Button, Footer, Input, Label, OptionList, RichLog, Sparkline, Static
 
 from ..config import ConfigError, GainConfig
-from ..control_socket import ProtocolError, validate_gains
+from ..control_socket import ProtocolError, _validate_args, validate_gains
 from ..telemetry import Command, CommandKind, State, Telemetry
 from .config_edit import GAIN_KEYS, candidate, parse_field, save_gains
 from .messages import CommandRequested
-from .widgets import JointsPanel, LinkPanel, PointsPlot, PreviewView, StatusBar
+from .widgets import MODES, JointsPanel, LinkPanel, PointsPlot, PreviewView, StatusBar, mode_text
 
 if TYPE_CHECKING:
     from .app import GimbalApp
@@ -32,6 +32,8 @@ class TouchButton(Button, can_focus=False):
 # States in which the first button releases the lock instead of taking one.
 LOCKED_STATES = (State.HOLD, State.ACQUIRE, State.RECOVER)
 ERROR_HISTORY = 120       # points in the error sparkline (one per new snapshot shown)
+# A tap on the preview selects this box around it as the centre target (capture pixels).
+TAP_BOX_PX = 80
 
 
 class MainScreen(Screen):
@@ -43,6 +45,9 @@ class MainScreen(Screen):
         Binding("r", "reacquire", "Re-acquire", show=False),
         Binding("o", "home", "Home", show=False),
         Binding("s", "stop", "Stop", show=False),
+        Binding("m", "next_mode", "Mode", show=False),
+        Binding("v", "views", "Views"),
+        Binding("t", "select_cluster", "Target", show=False),
         Binding("e", "servos", "Servos"),
         Binding("p", "toggle_view", "Plot"),
         Binding("g", "app.settings", "Gains"),
@@ -84,6 +89,7 @@ class MainScreen(Screen):
                 with Horizontal(id="err-row"):
                     yield Label("err", id="err-label")
                     yield Sparkline([], id="err-spark")
+                yield Static("", id="mode-info")
                 yield Static("", id="message")
                 yield Static("", id="notice")
                 yield Static("", id="stages")
@@ -94,6 +100,7 @@ class MainScreen(Screen):
             yield TouchButton("Hold", id="hold", variant="success")
             yield TouchButton("Re-acquire", id="reacquire", variant="primary")
             yield TouchButton("Home", id="home")
+            yield TouchButton("Mode", id="mode")
             yield TouchButton("Stop", id="stop", variant="error")
         yield Footer()
 
@@ -116,6 +123,7 @@ class MainScreen(Screen):
             self.query_one("#err-spark", Sparkline).data = list(self._errors)
         self._set_text("#err-label", f"err {t.error_px:.1f}px" if math.isfinite(t.error_px)
                        else "err —")
+        self._set_text("#mode-info", mode_text(t) or f"mode {t.mode or 'hold'}")
         self._set_text("#message", t.message)
         self._set_text("#stages", _stages_text(t.stage_ms))
         locked = t.state in LOCKED_STATES
@@ -171,6 +179,33 @@ class MainScreen(Screen):
     def action_toggle_view(self) -> None:
         self.show_plot = not self.show_plot
 
+    def action_next_mode(self) -> None:
+        """Cycle hold -> centre -> slew -> dct (set_mode; the controller keeps the setpoint)."""
+        t = self.telemetry
+        cur = t.mode if t is not None and t.mode in MODES else "hold"
+        nxt = MODES[(MODES.index(cur) + 1) % len(MODES)]
+        self.post_message(CommandRequested(Command(CommandKind.SET_MODE, {"mode": nxt})))
+
+    def action_select_cluster(self) -> None:
+        """Centre on the whole feature cluster (select_target without a box)."""
+        self.post_message(CommandRequested(Command(CommandKind.SELECT_TARGET)))
+
+    def action_views(self) -> None:
+        self.app.push_screen(ViewsScreen())
+
+    @on(PreviewView.Tapped)
+    def _tapped(self, event: PreviewView.Tapped) -> None:
+        """Tap on the preview in the centre mode: the box around it is the target."""
+        t = self.telemetry
+        if t is None or t.mode != "centre":
+            self.notice = "tap: switch to the centre mode first (m)"
+            return
+        self.post_message(CommandRequested(tap_target_command(t, event.x_px, event.y_px)))
+
+    @on(Button.Pressed, "#mode")
+    def _mode(self) -> None:
+        self.action_next_mode()
+
     @on(Button.Pressed, "#hold")
     def _hold(self) -> None:
         self.action_hold_release()
@@ -186,6 +221,17 @@ class MainScreen(Screen):
     @on(Button.Pressed, "#stop")
     def _stop(self) -> None:
         self.action_stop()
+
+
+def tap_target_command(t: Telemetry, x_px: float, y_px: float) -> Command:
+    """select_target with a TAP_BOX_PX box (capture px) around a tap at processing px (x, y)."""
+    iw, ih = t.image_size if t.image_size[0] > 0 else (1, 1)
+    cw, ch = t.capture_size if t.capture_size[0] > 0 else (iw, ih)
+    cx, cy = x_px * cw / iw, y_px * ch / ih
+    h = TAP_BOX_PX / 2
+    box = [round(max(0.0, cx - h), 1), round(max(0.0, cy - h), 1),
+           round(min(float(cw), cx + h), 1), round(min(float(ch), cy + h), 1)]
+    return Command(CommandKind.SELECT_TARGET, {"rect_px": box})
 
 
 def _stages_text(stage_ms: dict[str, float]) -> str:
@@ -339,5 +385,108 @@ class LogScreen(Screen):
         return list(getattr(self.app, "events", ()))
 
     @on(Button.Pressed, "#log-back")
+    def _back(self) -> None:
+        self.app.pop_screen()
+
+
+class ViewsScreen(Screen):
+    """Saved views: save the current one under a name, go to (slew) or delete the selected one."""
+
+    BINDINGS = [Binding("escape", "app.pop_screen", "Back"),
+                Binding("enter", "goto", "Go to", show=False),
+                Binding("delete", "delete", "Delete", show=False)]
+
+    @property
+    def gimbal_app(self) -> "GimbalApp":
+        return self.app  # type: ignore[return-value]
+
+    @property
+    def status_text(self) -> str:
+        return str(self.query_one("#views-status", Static).render())
+
+    @property
+    def names(self) -> list[str]:
+        ol = self.query_one("#views-list", OptionList)
+        return [str(ol.get_option_at_index(i).prompt) for i in range(ol.option_count)]
+
+    def compose(self) -> ComposeResult:
+        yield Static("Saved views", id="views-title")
+        yield OptionList(id="views-list")
+        with Horizontal(id="views-save-row"):
+            yield Input(placeholder="name (A-Z a-z 0-9 _ . -)", id="view-name")
+            yield TouchButton("Save", id="view-save", variant="success")
+        yield Static("", id="views-status")
+        with Horizontal(id="views-buttons"):
+            yield TouchButton("Go to", id="view-goto", variant="primary")
+            yield TouchButton("Delete", id="view-delete", variant="error")
+            yield TouchButton("Back", id="views-back")
+        yield Footer()
+
+    def on_mount(self) -> None:
+        snap = self.gimbal_app.handle.snapshot()
+        self.set_names(list(snap.views))
+        self._run(Command(CommandKind.LIST_VIEWS))
+
+    def set_names(self, names: list[str]) -> None:
+        ol = self.query_one("#views-list", OptionList)
+        if names == self.names:
+            return
+        keep = ol.highlighted
+        ol.clear_options()
+        ol.add_options(names)
+        if names:
+            ol.highlighted = min(keep or 0, len(names) - 1)
+
+    def set_status(self, text: str, error: bool = False) -> None:
+        w = self.query_one("#views-status", Static)
+        w.update(text)
+        w.set_class(error, "-error")
+
+    def selected(self) -> str | None:
+        ol = self.query_one("#views-list", OptionList)
+        if ol.highlighted is None or ol.option_count == 0:
+            return None
+        return str(ol.get_option_at_index(ol.highlighted).prompt)
+
+    @work(group="views", exclusive=True)
+    async def _run(self, cmd: Command) -> None:
+        res = await self.gimbal_app.execute(cmd)
+        if res.data and isinstance(res.data.get("views"), list):
+            self.set_names([str(v) for v in res.data["views"]])
+        else:
+            self.set_names(list(self.gimbal_app.handle.snapshot().views))
+        if cmd.kind is not CommandKind.LIST_VIEWS or not res.ok:
+            self.set_status(res.message if res.ok else f"refused: {res.message}", not res.ok)
+        if res.ok and cmd.kind is CommandKind.GOTO_VIEW:
+            self.app.pop_screen()          # watch the slew on the main screen
+
+    @on(Button.Pressed, "#view-save")
+    @on(Input.Submitted, "#view-name")
+    def action_save(self) -> None:
+        name = self.query_one("#view-name", Input).value.strip()
+        try:
+            args = _validate_args(CommandKind.SAVE_VIEW, {"name": name})
+        except ProtocolError as exc:
+            self.set_status(f"name: {exc.message}", True)
+            return
+        self._run(Command(CommandKind.SAVE_VIEW, args))
+
+    @on(Button.Pressed, "#view-goto")
+    def action_goto(self) -> None:
+        name = self.selected()
+        if name is None:
+            self.set_status("no view selected", True)
+            return
+        self._run(Command(CommandKind.GOTO_VIEW, {"name": name}))
+
+    @on(Button.Pressed, "#view-delete")
+    def action_delete(self) -> None:
+        name = self.selected()
+        if name is None:
+            self.set_status("no view selected", True)
+            return
+        self._run(Command(CommandKind.DELETE_VIEW, {"name": name}))
+
+    @on(Button.Pressed, "#views-back")
     def _back(self) -> None:
         self.app.pop_screen()

@@ -13,6 +13,8 @@ from rich.color import Color
 from rich.segment import Segment
 from rich.style import Style
 from rich.text import Text
+from textual import events
+from textual.message import Message
 from textual.reactive import reactive
 from textual.strip import Strip
 from textual.widget import Widget
@@ -30,6 +32,28 @@ STATE_STYLE = {
 }
 TRACKED_RGB = (40, 230, 80)     # green: where the features are
 DESIRED_RGB = (230, 60, 230)    # magenta: where they should be
+TARGET_RGB = (255, 210, 0)      # yellow: the centre mode's target box
+MODES = ("hold", "centre", "slew", "dct")
+
+
+def mode_text(t: Telemetry) -> str:
+    """One line about the control mode (empty in the hold mode): phase, slew progress and
+    failure reason, DCT iterations."""
+    if t.mode == "hold" or not t.mode:
+        return ""
+    parts = [f"mode {t.mode}"]
+    if t.mode_phase:
+        parts.append(t.mode_phase)
+    if t.mode == "slew":
+        if math.isfinite(t.slew_progress):
+            parts.append(f"{100 * t.slew_progress:.0f}%")
+        if math.isfinite(t.slew_planned_s):
+            parts.append(f"plan {t.slew_planned_s:.2f} s")
+        if t.mode_phase == "failed" and t.mode_reason:
+            parts.append(f"— {t.mode_reason}")
+    elif t.mode == "dct":
+        parts.append(f"{t.dct_iterations} it" + (" ✓" if t.dct_converged else ""))
+    return " ".join(parts)
 
 
 def fmt(x: float, nd: int = 1, unit: str = "", width: int = 0) -> str:
@@ -220,7 +244,17 @@ class PointsPlot(Widget):
 
 class PreviewView(Widget):
     """Low-resolution camera preview drawn with half blocks (▀: two pixels per cell), with the
-    tracked features (green) and their desired positions (magenta) overlaid."""
+    tracked features (green), their desired positions (magenta) and the centre target box
+    (yellow) overlaid. A tap (click) posts :class:`PreviewView.Tapped` with the point in
+    processing-image pixels."""
+
+    class Tapped(Message):
+        """A tap on the preview; ``x_px``, ``y_px``: processing-image pixels."""
+
+        def __init__(self, x_px: float, y_px: float) -> None:
+            super().__init__()
+            self.x_px = x_px
+            self.y_px = y_px
 
     telemetry: reactive[Telemetry | None] = reactive(None, always_update=True)
     """The snapshot shown."""
@@ -236,6 +270,27 @@ class PreviewView(Widget):
 
     def on_resize(self) -> None:
         self._lines = []
+
+    def cell_to_image_px(self, x: int, y: int) -> tuple[float, float] | None:
+        """Processing-image pixel under the cell (x, y) of the widget, or None (off the picture)."""
+        t = self.telemetry
+        w, h = self.size.width, self.size.height
+        if t is None or t.preview is None or t.preview.ndim != 2 or w <= 0 or h <= 0:
+            return None
+        ih, iw = t.preview.shape
+        scale = min(w / iw, 2 * h / ih)
+        ow, oh = max(1, int(iw * scale)), max(1, int(ih * scale))
+        pad, top = (w - ow) // 2, (h - (oh + 1) // 2) // 2
+        cx, cy = x - pad, 2 * (y - top) + 0.5          # a cell is two picture rows
+        if not (0 <= cx < ow and 0 <= cy < oh):
+            return None
+        src_w, src_h = t.image_size if t.image_size[0] > 0 else (iw, ih)
+        return ((cx + 0.5) * src_w / ow, cy * src_h / oh)
+
+    def on_click(self, event: events.Click) -> None:
+        p = self.cell_to_image_px(event.x, event.y)
+        if p is not None:
+            self.post_message(self.Tapped(*p))
 
     def render_line(self, y: int) -> Strip:
         size = (self.size.width, self.size.height)
@@ -303,4 +358,12 @@ def render_preview_rgb(t: Telemetry, max_w: int, max_h: int) -> np.ndarray:
         r = (p[:, 1] * oh / src_h).astype(int)
         ok = (c >= 0) & (c < ow) & (r >= 0) & (r < oh)
         rgb[r[ok], c[ok]] = colour
+    if t.target_box is not None:
+        x0, y0, x1, y1 = t.target_box
+        c0, c1 = (int(np.clip(v * ow / src_w, 0, ow - 1)) for v in (x0, x1))
+        r0, r1 = (int(np.clip(v * oh / src_h, 0, oh - 1)) for v in (y0, y1))
+        rgb[r0, c0:c1 + 1] = TARGET_RGB
+        rgb[r1, c0:c1 + 1] = TARGET_RGB
+        rgb[r0:r1 + 1, c0] = TARGET_RGB
+        rgb[r0:r1 + 1, c1] = TARGET_RGB
     return rgb
