@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 
 import cv2
+import numpy as np
 import pytest
 
 from gimbal_vbac.config import SIM_CONFIG, load_config
@@ -102,3 +103,55 @@ def test_cli_bad_mode_flags(args, fragment):
     r = _cli(*args)
     assert r.returncode == 2, r.stderr
     assert fragment in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def _script(steps, results):
+    """A `server` for simulate(): runs (t_s, Command) steps against the controller on its
+    clock and records (t_s, command, result, q_cmd_deg before, q_cmd_deg after)."""
+    from contextlib import asynccontextmanager
+
+    @asynccontextmanager
+    async def serve(controller):
+        async def run_steps():
+            for t, cmd in steps:
+                await controller.clock.sleep(max(0.0, t - controller.clock.now()))
+                res = await controller.command(cmd)
+                results.append((controller.clock.now(), cmd, res))
+        task = asyncio.get_running_loop().create_task(run_steps())
+        try:
+            yield
+        finally:
+            task.cancel()
+    return serve
+
+
+def test_mode_switches_keep_the_setpoint_continuous_and_view_commands_answer():
+    from gimbal_vbac.telemetry import Command, CommandKind as K
+    steps = [(0.8, Command(K.SET_MODE, {"mode": "centre"})),
+             (1.3, Command(K.SELECT_TARGET, {"rect_px": (240.0, 160.0, 400.0, 320.0)})),
+             (1.8, Command(K.SET_MODE, {"mode": "dct"})),
+             (2.3, Command(K.SET_MODE, {"mode": "hold"})),
+             (2.5, Command(K.SAVE_VIEW, {"name": "here"})),
+             (2.6, Command(K.LIST_VIEWS)),
+             (2.7, Command(K.GOTO_VIEW, {"name": "nowhere"})),
+             (2.8, Command(K.DELETE_VIEW, {"name": "here"})),
+             (2.9, Command(K.LIST_VIEWS))]
+    results = []
+    cfg = sim_config(CFG, duration_s=3.2, motion="still", seed=1)
+    res = asyncio.run(simulate(cfg, server=_script(steps, results)))
+    assert [r[1].kind for r in results] == [s[1].kind for s in steps]
+    ok = {r[1].kind.value + str(i): r[2] for i, r in enumerate(results)}
+    assert all(r[2].ok for r in results if r[1].kind not in (K.GOTO_VIEW,)), results
+    assert not ok["goto_view6"].ok and "nowhere.npz: no such view file" in ok["goto_view6"].message
+    assert ok["list_views5"].data == {"views": ["here"]}
+    assert ok["list_views8"].data == {"views": []}
+    assert "target: " in ok["select_target1"].message
+    ev = [e for _, e, _ in res.controller.mode_log]
+    # set_mode centre takes the cluster, select_target the box
+    assert ev[:5] == ["mode", "target", "target", "mode", "dct_start"] and "save_view" in ev
+    # the setpoint never jumps at a switch (still base: the largest per-frame change of the
+    # commanded joints is the centring move, ~0.03 deg)
+    rec = res.controller.recorder.records()
+    dq = np.abs(np.diff(rec["q_cmd_deg"], axis=0)).max(1)
+    assert dq.max() < 0.2, dq.max()
+    assert res.report["final_state"] == "HOLD" and res.report["mode"] == "hold"
