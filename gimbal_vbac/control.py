@@ -32,8 +32,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from .config import Config
-from .ibvs import AdaptiveGain, damped_pinv, feature_jacobian, integrate_setpoint, interaction_for
-from .kinematics import ee_jacobian, homogeneous, rpy_deg_to_matrix, velocity_twist
+from .ibvs import (AdaptiveGain, _damped_pinv, _integrate_setpoint, _interaction_into,
+                   feature_jacobian, integrate_setpoint, interaction_for)
+from .kinematics import _ee_jacobian_into, ee_jacobian, homogeneous, rpy_deg_to_matrix, velocity_twist
 
 LAWS = ("proportional", "feedforward", "pid")
 
@@ -203,6 +204,8 @@ class ControlCore:
         self.upper_rad = np.radians(k.joint_upper_deg)
         self.home_rad = np.radians(k.home_deg)
         self.max_speed_rad_s = np.radians([s.max_speed_deg_s for s in cfg.servos])
+        # one firmware tick (0.5 us of pulse, PROTOCOL.md section 3) as a joint angle, rad
+        self.tick_rad = np.radians([0.5 / s.us_per_deg for s in cfg.servos])
         ff = c.feedforward
         self.ff_enabled = self.law == "feedforward"
         self.ff_filter_hz = ff.filter_hz
@@ -258,6 +261,10 @@ class ControlCore:
             raise ValueError(f"s and s_star must both be (N>=3, 2), got {s.shape} and {s_star.shape}")
         if not (dt_s > 0 and math.isfinite(dt_s)):
             raise ValueError(f"dt_s must be a finite time > 0 s, got {dt_s}")
+        if not (np.isfinite(s).all() and np.isfinite(s_star).all()):
+            raise ValueError("s and s_star must be finite")
+        # Inputs are checked once here; the per-frame maths below calls the unchecked cores
+        # of ibvs/kinematics (the public functions validate each argument, ~25 % of a step).
         e = (s - s_star).reshape(-1)
         t_exp = t_capture_s - self.camera_latency_s
         self.servo.advance(t_now_s)
@@ -265,16 +272,16 @@ class ControlCore:
             return self._pid_step(s, s_star, e, dt_s)
 
         q_exp = self.servo.at(t_exp)                      # joints when the image was exposed
-        L_hat = interaction_for(self.interaction, s, s_star, self.depth_m)
-        J = feature_jacobian(L_hat, self.cVe, ee_jacobian(q_exp, self.L_m, out=self._eJe))
-        J_pinv = damped_pinv(J, self.damping)
-        lam = self.gain.for_error(e)
+        L_hat = self._interaction(s, s_star)
+        J = L_hat @ (self.cVe @ _ee_jacobian_into(q_exp, self.L_m, self._eJe))
+        J_pinv = _damped_pinv(J, self.damping)
+        lam = self.gain._value(float(np.max(np.abs(e))))
         horizon = 0.0
         q_rate = np.zeros(3)
         if not self.ff_enabled:
             q_dot = -lam * (J_pinv @ e)
-            q_new, at_limit = integrate_setpoint(self.q_cmd, q_dot, dt_s, self.lower_rad,
-                                                 self.upper_rad, self.max_speed_rad_s)
+            q_new, at_limit = _integrate_setpoint(self.q_cmd, q_dot, dt_s, self.lower_rad,
+                                                  self.upper_rad, self.max_speed_rad_s)
         else:
             # q* = the joint angles that would have cancelled the error at exposure time. It
             # moves only with the disturbance (our own motion cancels out through q_exp), so
@@ -297,13 +304,33 @@ class ControlCore:
             q_ff = self.q_cmd + (self.q_rate + 0.5 * self._ff_accel * dt_s) * dt_s
             beta = 1.0 - math.exp(-self.correction_gain * dt_s)
             q_target = q_ff + beta * (q_star_pred - q_ff)
+            # Hysteresis of 3/4 of a firmware tick (0.5 us) per joint while the joint is
+            # (nearly) at rest: measurement noise must not dither the setpoint across a tick
+            # boundary, the servo would follow every flip (the proportional law's small
+            # corrections never reach a tick, which is why it is quiet at rest).
+            slow = np.abs(q_rate) * dt_s < self.tick_rad
+            q_target = np.where(slow & (np.abs(q_target - self.q_cmd) < 0.75 * self.tick_rad),
+                                self.q_cmd, q_target)
             q_dot = (q_target - self.q_cmd) / dt_s
-            q_new, at_limit = integrate_setpoint(self.q_cmd, q_dot, dt_s, self.lower_rad,
-                                                 self.upper_rad, self.max_speed_rad_s)
+            q_new, at_limit = _integrate_setpoint(self.q_cmd, q_dot, dt_s, self.lower_rad,
+                                                  self.upper_rad, self.max_speed_rad_s)
         self.q_cmd = q_new
         self.q_rate = np.where(at_limit, 0.0, q_rate)
         return ControlOutput(q_new.copy(), q_dot, self.q_rate.copy(), at_limit, float(lam),
                              float(np.linalg.norm(e)), horizon)
+
+    def _interaction(self, s: np.ndarray, s_star: np.ndarray) -> np.ndarray:
+        """L_hat (2N, 6) for control.interaction, one depth estimate (ibvs.interaction_for)."""
+        inv_z = 1.0 / self.depth_m
+        n2 = 2 * s.shape[0]
+        if self.interaction == "current":
+            return _interaction_into(s, inv_z, np.empty((n2, 6)))
+        if self.interaction == "desired":
+            return _interaction_into(s_star, inv_z, np.empty((n2, 6)))
+        L = _interaction_into(s, inv_z, np.empty((n2, 6)))
+        L += _interaction_into(s_star, inv_z, np.empty((n2, 6)))
+        L *= 0.5
+        return L
 
     def _update_disturbance(self, q_star: np.ndarray, t_exp: float) -> None:
         """Estimate q*, its rate and acceleration at ``t_exp`` from the recent q* samples.
@@ -327,7 +354,10 @@ class ControlCore:
         Q = np.stack([h[1] for h in hist])                    # (n, 3)
         order = 2 if n >= 5 else 1
         A = np.vander(tau, order + 1, increasing=True)        # columns 1, tau, tau^2
-        coef, *_ = np.linalg.lstsq(A, Q, rcond=None)
+        # Normal equations: a 2x2/3x3 inverse, reused for the standard errors below (cheaper
+        # than lstsq's SVD; the window's tau spread keeps A^T A well conditioned).
+        AtA_inv = np.linalg.inv(A.T @ A)
+        coef = AtA_inv @ (A.T @ Q)
         # Shrink the derivatives by their significance: at rest they are pure measurement
         # noise, and extrapolating noise over the ~55 ms horizon is what makes cheap servos
         # jitter. A derivative b with standard error se is scaled by b^2 / (b^2 + 4 se^2):
@@ -339,7 +369,7 @@ class ControlCore:
             var = np.sum(resid * resid, axis=0) / dof
             self._qstar_var = var if self._qstar_var is None else 0.9 * self._qstar_var + 0.1 * var
         if self._qstar_var is not None:
-            cov_diag = np.diag(np.linalg.inv(A.T @ A))         # per unit noise variance
+            cov_diag = np.diag(AtA_inv)                        # per unit noise variance
             for i in range(1, order + 1):
                 se2 = cov_diag[i] * self._qstar_var
                 b2 = coef[i] * coef[i]

@@ -99,6 +99,11 @@ def interaction_matrix(xy_norm, depth_m, out: np.ndarray | None = None) -> np.nd
         out = np.empty((2 * n, 6))
     else:
         _check_out("out", out, (2 * n, 6))
+    return _interaction_into(xy, inv_z, out)
+
+
+def _interaction_into(xy: np.ndarray, inv_z, out: np.ndarray) -> np.ndarray:
+    """interaction_matrix without input checks (xy (N, 2), inv_z = 1/Z scalar or (N,))."""
     x = xy[:, 0]
     y = xy[:, 1]
     lx = out[0::2]
@@ -180,6 +185,11 @@ def damped_pinv(J, damping: float) -> np.ndarray:
     mu = _finite_scalar("damping", damping)
     if mu < 0.0:
         raise ValueError(f"damping must be >= 0, got {mu}")
+    return _damped_pinv(J, mu)
+
+
+def _damped_pinv(J: np.ndarray, mu: float) -> np.ndarray:
+    """damped_pinv without input checks."""
     m, n = J.shape
     mu2 = mu * mu
     if mu == 0.0:
@@ -261,7 +271,14 @@ class AdaptiveGain:
     def for_error(self, e) -> float:
         """lambda(||e||_inf) for an error vector e (as ViSP's operator()(vpColVector))."""
         e = _as_finite("e", e, (None,))
-        return self.value(float(np.max(np.abs(e))) if e.size else 0.0)
+        return self._value(float(np.max(np.abs(e))) if e.size else 0.0)
+
+    def _value(self, x: float) -> float:
+        """value() without input checks (x finite, >= 0)."""
+        a = self.lambda0 - self.lambda_inf
+        if a == 0.0:
+            return self.lambda_inf
+        return a * math.exp(-self.slope * x / a) + self.lambda_inf
 
 
 def _gain_value(gain, e: np.ndarray) -> float:
@@ -346,6 +363,11 @@ def integrate_setpoint(q_cmd_rad, q_dot_rad_s, dt_s: float, lower_rad, upper_rad
     vmax = _as_finite("max_speed_rad_s", vmax, (3,))
     if np.any(vmax <= 0.0):
         raise ValueError(f"max_speed_rad_s must be > 0 rad/s, got {vmax}")
+    return _integrate_setpoint(q, qd, dt, lo, hi, vmax)
+
+
+def _integrate_setpoint(q, qd, dt, lo, hi, vmax) -> tuple[np.ndarray, np.ndarray]:
+    """integrate_setpoint without input checks (vmax: (3,))."""
     speed = np.abs(qd)
     over = speed > vmax
     if np.any(over):

@@ -403,6 +403,11 @@ def ee_jacobian(q, L: float, out: np.ndarray | None = None) -> np.ndarray:
         out = np.empty(q.shape[:-1] + (6, 3))
     else:
         _check_out("out", out, q.shape[:-1] + (6, 3))
+    return _ee_jacobian_into(q, L, out)
+
+
+def _ee_jacobian_into(q: np.ndarray, L: float, out: np.ndarray) -> np.ndarray:
+    """ee_jacobian without input checks, for a hot loop whose inputs are already valid."""
     c2, s2 = np.cos(q[..., 1]), np.sin(q[..., 1])
     c3, s3 = np.cos(q[..., 2]), np.sin(q[..., 2])
     out[..., 0, 0] = s2 * s3 * L
