@@ -289,6 +289,13 @@ class Controller:
         if self.state is not State.FAULT:
             self._resume_state = State.RECOVER if self.tracker.locked else (
                 State.ACQUIRE if self.state is not State.IDLE else State.IDLE)
+            if self._slewing:             # a timed plan cannot survive the gap
+                ctl = self.mode_controller("slew")
+                ctl.cancel(f"fault: {reason}")
+                self._mode_reason = ctl.reason
+                self._slewing = False
+                self.core.reset(np.array(ctl.q_cmd, float), self.clock.now())
+                self._mode_event("slew_failed", ctl.reason)
             self.stats.faults += 1
             self._set_state(State.FAULT, reason)
         self._fault_reason = reason
@@ -323,6 +330,7 @@ class Controller:
         self._link_was_up = self.link.connected and self._link_ready
         if self.state is State.FAULT and self._camera_ok and (up or self.link is None):
             self._set_state(self._resume_state, "resumed")
+            self._modes_resume()
 
     async def _keep_link(self) -> None:
         """Connect (retrying with back-off), then clear a latched failsafe and enable.
@@ -533,6 +541,15 @@ class Controller:
             self._mode_event("slew_failed", ctl.reason)
         return out
 
+    def _modes_resume(self) -> None:
+        """Back from FAULT: the active mode continues from the setpoint the link re-armed
+        with (its target / DCT reference are kept)."""
+        t = self.clock.now()
+        if self._dct_active:
+            self.mode_controller("dct").reset(self.core.q_cmd, t)
+        if self.mode == "centre" and self.selector.acquired:
+            self.mode_controller("centre").reset(self.core.q_cmd, t)
+
     def _relock_or_idle(self, t: float, why: str) -> None:
         """End of a slew: hold the view reached (a fresh tracker reference) or, without
         enough features, hold the setpoint in IDLE."""
@@ -732,6 +749,11 @@ class Controller:
             self.stats.locks += 1
             self.core.reset(self.core.q_cmd, self.clock.now())
             self._set_state(State.HOLD, "hold")
+            if self.mode == "centre" and not self.selector.acquired:
+                try:
+                    self._acquire_target(self._last_result)
+                except TargetError as exc:
+                    return CommandResult(True, f"holding; no centre target ({exc})")
             return CommandResult(True, "holding")
         if k is CommandKind.RELEASE:
             self.tracker.unlock()
