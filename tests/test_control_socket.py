@@ -379,3 +379,19 @@ async def test_client_sees_the_server_go_away(tmp_path, fake):
     res = await c.command(Command(CommandKind.HOLD))
     assert not res.ok and "not connected" in res.message
     await c.close()
+
+
+def test_mode_telemetry_round_trips_through_json():
+    from gimbal_vbac.control_socket import encode
+    from gimbal_vbac.telemetry import Telemetry
+    t = make_telemetry(mode="slew", mode_phase="failed", mode_reason="saved view 'x' not found",
+                       target_box=(10.0, 20.5, 50.0, 60.0), views=("door", "win.2"),
+                       slew_progress=0.5, slew_planned_s=1.387, dct_iterations=7,
+                       dct_converged=True)
+    back = Telemetry.from_json(json.loads(encode(t.to_json())))
+    for k in ("mode", "mode_phase", "mode_reason", "target_box", "views", "capture_size",
+              "slew_progress", "slew_planned_s", "dct_iterations", "dct_converged"):
+        assert getattr(back, k) == getattr(t, k), k
+    old = Telemetry.from_json({k: v for k, v in json.loads(encode(make_telemetry().to_json())).items()
+                               if k not in ("mode", "views", "target_box", "slew_progress")})
+    assert old.mode == "hold" and old.views == () and old.target_box is None
