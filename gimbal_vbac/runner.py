@@ -372,7 +372,22 @@ def _summary_text(r: dict, wall_s: float) -> str:
         f"loop {r['loop_hz']:.1f} Hz, {r['frames']} frames, {r['frames_dropped']} dropped, "
         f"latency mean {f(r['latency_ms_mean'], '{:.1f}')} ms, "
         f"{r['reacquisitions']} re-acquisitions, {r['faults']} faults, final state {r['final_state']}",
+        *_mode_summary(r),
     ])
+
+
+def _mode_summary(r: dict) -> list[str]:
+    keys = {"slew": ("slew_time_s", "planned_time_s", "final_error_deg", "overshoot_deg",
+                     "slew_phase"),
+            "dct": ("final_error_deg", "iterations", "dct_converged"),
+            "centre": ("centre_error_px_rms",)}.get(r.get("mode"), ())
+    if "initial_offset_deg" in r and "final_error_deg" not in keys:
+        keys = keys + ("final_error_deg",)
+    if not keys:
+        return []
+    cells = [f"{k} {r.get(k):.4g}" if isinstance(r.get(k), float) else f"{k} {r.get(k)}"
+             for k in keys]
+    return [f"mode {r['mode']}: " + ", ".join(cells)]
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
