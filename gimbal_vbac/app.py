@@ -133,6 +133,7 @@ class Controller:
         self._link_was_up = False
         self._link_ready = link is None     # cleared failsafe + enabled after (re)connect
         self._link_task: Optional[asyncio.Task] = None
+        self._arming = False                  # inside a link bring-up exchange
         self._fault_reason = ""
         self._resume_state = State.ACQUIRE
         self._latency = deque(maxlen=LATENCY_WINDOW)
@@ -193,13 +194,22 @@ class Controller:
     def stopping(self) -> bool:
         return self._stop.is_set()
 
+    @property
+    def link_arming(self) -> bool:
+        """The link is being brought up or re-armed right now (handshake, failsafe clear,
+        enable): a request/reply exchange, not a wait. The virtual-time simulator holds time
+        still meanwhile, so the outcome does not depend on how fast the machine is."""
+        return self._arming
+
     # ------------------------------------------------------------------ main loop
 
     async def run(self, duration_s: Optional[float] = None) -> RunStats:
         """Run until request_stop(), a STOP command, the source ends, or ``duration_s`` passes
         on the controller clock. Servos hold and the link is closed on the way out."""
-        self.source.start()
         t_start = self.clock.now()
+        started = self._try_start_source()
+        backoff = self.cfg.camera.reopen_backoff_min_s
+        t_retry = t_start + backoff
         try:
             if self.link is not None:
                 self._link_task = asyncio.get_running_loop().create_task(self._keep_link(),
@@ -212,6 +222,18 @@ class Controller:
                     break
                 if self.link is not None and self.link.fatal_error is not None:
                     raise self.link.fatal_error
+                if not started:
+                    # The camera was missing at start: FAULT, retry with back-off, and keep
+                    # the watchdog fed meanwhile (sleep in slices shorter than WatchdogSec/2).
+                    if self.clock.now() >= t_retry:
+                        started = self._try_start_source()
+                        backoff = min(2 * backoff, self.cfg.camera.reopen_backoff_max_s)
+                        t_retry = self.clock.now() + backoff
+                    if not started:
+                        await self.clock.sleep(min(READ_SLICE_S, max(0.0, t_retry - self.clock.now())))
+                        self._apply_commands()
+                        self._tick_idle()
+                        continue
                 frame = await self._next_frame()
                 self._apply_commands()
                 if frame is None:
@@ -221,6 +243,14 @@ class Controller:
         finally:
             await self._shutdown()
         return self.stats
+
+    def _try_start_source(self) -> bool:
+        try:
+            self.source.start()
+        except SourceError as exc:
+            self._camera_lost(str(exc))
+            return False
+        return True
 
     async def _shutdown(self) -> None:
         # Hold: stop streaming (the firmware keeps the last target, then its failsafe holds).
@@ -338,16 +368,25 @@ class Controller:
         The SerialLink reconnects by itself once connected; this task runs again after each
         loss to re-arm the firmware (a latched failsafe is never cleared by the link alone).
         """
+        try:
+            await self._keep_link_loop()
+        finally:
+            self._arming = False
+
+    async def _keep_link_loop(self) -> None:
         link = self.link
         backoff = self.cfg.serial.reconnect_backoff_min_s
         first = not link.connected and link.stats().connects == 0
         while not self._stop.is_set():
             try:
                 if first:
+                    self._arming = True
                     await link.connect()
                     first = False
                 else:
+                    self._arming = False
                     await link.wait_connected(None)
+                    self._arming = True
                 hello = link.hello
                 # Start from where the servos are: the firmware's commanded pulses.
                 status = await link.get_status()
@@ -359,12 +398,14 @@ class Controller:
                                 self.clock.now())
                 self._link_ready = True
                 self._link_was_up = True
+                self._arming = False
                 self.message = f"firmware {hello.fw_version_str if hello else '?'} ready"
                 log.info("link up: %s", self.message)
                 if self.notifier is not None:
                     self.notifier.ready(self.message)
                 return
             except LinkError as exc:
+                self._arming = False
                 if exc.fatal:
                     log.error("%s", exc)
                     link.fatal_error = exc

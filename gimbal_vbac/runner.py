@@ -286,6 +286,8 @@ async def simulate(cfg: Config, *, faults=None, record_dir: str | None = None,
     if mode == "dct" and initial_offset_deg:
         # the reference: the view at the reference pose (on the board: the frame on entering)
         controller.dct_reference = world.render(0.0, q_home, index=0)
+    if not cfg.sim.realtime:
+        source.hold_time = lambda: controller.link_arming
     _signals(asyncio.get_running_loop(), controller)
     wall0 = time.perf_counter()
     srv_ctx = None
@@ -470,7 +472,8 @@ def _tui_server(cfg: Config, config_path: str):
 
 # ------------------------------------------------------------------------------ run (board)
 
-async def run_board(cfg: Config, config_path: str, *, with_socket: bool = True) -> int:
+async def run_board(cfg: Config, config_path: str, *, with_socket: bool = True,
+                    with_tui: bool = False) -> int:
     from .app import Controller
     from .control_socket import ControlServer, ControlSocketError
     from .sdnotify import Notifier
@@ -488,6 +491,7 @@ async def run_board(cfg: Config, config_path: str, *, with_socket: bool = True) 
                             config_path=config_path)
     _signals(asyncio.get_running_loop(), controller)
     server = ControlServer(controller, cfg.telemetry, config_path=config_path) if with_socket else None
+    ui = None
     try:
         if server is not None:
             try:
@@ -495,11 +499,17 @@ async def run_board(cfg: Config, config_path: str, *, with_socket: bool = True) 
             except ControlSocketError as exc:
                 log.error("%s", exc)
                 return EXIT_FAILURE
+        if with_tui:
+            import subprocess
+            ui = subprocess.Popen([sys.executable, "-m", "gimbal_vbac", "tui", "--socket",
+                                   cfg.telemetry.socket_path, "--config", config_path])
         await controller.run()
     except LinkError as exc:
         log.error("%s", exc)
         return EXIT_FAILURE
     finally:
+        if ui is not None and ui.poll() is None:
+            ui.terminate()
         if server is not None:
             await server.close()
     return EXIT_OK
@@ -516,7 +526,10 @@ def cmd_run(args: argparse.Namespace) -> int:
                          f"`run` drives real hardware (v4l2 or replay)")
     if cfg.serial.port.startswith("sim://"):
         log.warning("serial.port is sim://: commanding the in-process simulated firmware")
-    return asyncio.run(run_board(cfg, args.config, with_socket=not args.no_socket))
+    if args.tui and args.no_socket:
+        raise UsageError("--tui: needs the control socket (drop --no-socket)")
+    return asyncio.run(run_board(cfg, args.config, with_socket=not args.no_socket,
+                                 with_tui=args.tui))
 
 
 # ------------------------------------------------------------------------------ CLI
@@ -554,6 +567,9 @@ def add_cli(sub) -> None:
     r = sub.add_parser("run", help="run the controller on the board (camera + Arduino)")
     r.add_argument("--config", default=str(DEFAULT_CONFIG), help=f"config file (default {DEFAULT_CONFIG})")
     r.add_argument("--no-socket", action="store_true", help="no control socket (no UI can attach)")
+    r.add_argument("--tui", action="store_true",
+                   help="also start the touchscreen UI on this terminal (its own process, so it "
+                        "cannot slow the control loop)")
     r.set_defaults(func=_guard(cmd_run))
 
 
