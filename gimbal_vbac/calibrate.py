@@ -31,7 +31,6 @@ import math
 import os
 import re
 import sys
-import tempfile
 import time
 import types
 from dataclasses import dataclass, field
@@ -40,6 +39,8 @@ from typing import Iterable, Iterator, Sequence
 
 import cv2
 import numpy as np
+
+from .fileio import atomic_write
 
 __all__ = ["Pattern", "ViewCollector", "CalibrationResult", "detect_board", "board_sharpness",
            "calibrate", "write_opencv_yaml", "write_ros_yaml", "add_cli", "run", "main",
@@ -244,42 +245,6 @@ def calibrate(views: Sequence[View], pattern: Pattern, image_size: tuple[int, in
                              k_coefficients=k_coefficients)
 
 
-def _atomic_write(path: Path, text: str, verify=None) -> None:
-    """Write via a temp file in the same directory, fsync, ``verify(temp_path)``, os.replace:
-    the old file stays until a complete, checked new one replaces it."""
-    path = Path(path)
-    try:
-        mode = path.stat().st_mode & 0o777
-    except FileNotFoundError:
-        umask = os.umask(0)
-        os.umask(umask)
-        mode = 0o666 & ~umask
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, mode)
-        if verify is not None:
-            verify(Path(tmp))
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-    try:
-        dfd = os.open(path.parent, os.O_RDONLY)
-        try:
-            os.fsync(dfd)
-        finally:
-            os.close(dfd)
-    except OSError:
-        pass
-
-
 def opencv_yaml_text(r: CalibrationResult) -> str:
     fs = cv2.FileStorage("calibration.yaml", cv2.FILE_STORAGE_WRITE | cv2.FILE_STORAGE_MEMORY)
     fs.writeComment(f"Camera calibration by gimbal-vbac calibrate-camera, {r.created}: "
@@ -346,12 +311,12 @@ def _verify_written(path: Path, r: CalibrationResult) -> None:
 
 
 def write_opencv_yaml(path: str | os.PathLike, r: CalibrationResult) -> None:
-    _atomic_write(Path(path), opencv_yaml_text(r), lambda tmp: _verify_written(tmp, r))
+    atomic_write(Path(path), opencv_yaml_text(r), verify=lambda tmp: _verify_written(tmp, r))
 
 
 def write_ros_yaml(path: str | os.PathLike, r: CalibrationResult,
                    camera_name: str = "gimbal_camera") -> None:
-    _atomic_write(Path(path), ros_yaml_text(r, camera_name), lambda tmp: _verify_written(tmp, r))
+    atomic_write(Path(path), ros_yaml_text(r, camera_name), verify=lambda tmp: _verify_written(tmp, r))
 
 
 def ros_path_for(output: Path) -> Path:

@@ -10,11 +10,12 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from .fileio import atomic_write
 
 STAGES = ("grab", "track", "undistort", "control", "link")
 
@@ -71,26 +72,9 @@ class Recorder:
         return np.concatenate([self._buf[i:], self._buf[:i]])
 
 
-def _atomic_write(path: Path, write) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-
-
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:
     """Write text to a temporary file beside ``path`` and rename it over ``path``."""
-    p = Path(path)
-    _atomic_write(p, lambda f: f.write(text.encode("utf-8")))
+    atomic_write(path, text)
 
 
 def write_run(directory: str | os.PathLike, recorder: Recorder, header: dict[str, Any]) -> Path:
@@ -99,7 +83,7 @@ def write_run(directory: str | os.PathLike, recorder: Recorder, header: dict[str
     d.mkdir(parents=True, exist_ok=True)
     recs = recorder.records()
     arrays = {name: recs[name] for name in RECORD_DTYPE.names}
-    _atomic_write(d / "records.npz", lambda f: np.savez_compressed(f, **arrays))
+    atomic_write(d / "records.npz", lambda f: np.savez_compressed(f, **arrays))
     meta = dict(header, records=len(recs), records_total=recorder.total,
                 capacity=recorder.capacity, stages=list(STAGES),
                 state_names=list(recorder.state_names),

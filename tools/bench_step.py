@@ -39,7 +39,6 @@ import argparse
 import asyncio
 import concurrent.futures
 import json
-import math
 import os
 import sys
 import threading

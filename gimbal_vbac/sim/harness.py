@@ -34,7 +34,7 @@ import numpy as np
 
 from ..clock import VirtualClock
 from ..config import Config
-from ..frames import Frame, SourceError, SourceStats
+from ..frames import Frame, SourceStats
 from ..simtarget import SimulatedFirmware
 from . import SimWorld
 
@@ -47,6 +47,25 @@ DRAIN_TIMEOUT_S = 2.0           # wall-clock wait for the pty to deliver what th
 def _ms(t_s: float) -> int:
     """Virtual seconds -> firmware milliseconds (floor; 1e-9 s guards float sums)."""
     return int(math.floor(t_s * 1000.0 + 1e-6))
+
+
+def run_firmware_until(fw: SimulatedFirmware, servos, period_k: int, t: float) -> int:
+    """Run the firmware's servo periods and the servo physics up to time t (s).
+
+    At each period end the firmware updates its pulses and the servos get the new ones (the
+    pulse a servo sees is held for a whole period); then both advance to t. Returns the
+    index of the last period end run.
+    """
+    while (period_k + 1) * SERVO_PERIOD_S <= t + 1e-9:
+        period_k += 1
+        tp = period_k * SERVO_PERIOD_S
+        servos.advance_to(tp)
+        fw.advance_to(_ms(tp))
+        if fw.enabled:
+            servos.command(np.asarray(fw.pulses_us, float))
+    servos.advance_to(t)
+    fw.advance_to(_ms(t))
+    return period_k
 
 
 class SimPty:
@@ -236,15 +255,7 @@ class VirtualSimSource:
         """Run the firmware periods and the servo physics up to virtual time t (s)."""
         if t < self._t_world:
             return
-        while (self._period_k + 1) * SERVO_PERIOD_S <= t + 1e-9:
-            self._period_k += 1
-            tp = self._period_k * SERVO_PERIOD_S
-            self.servos.advance_to(tp)
-            self.fw.advance_to(_ms(tp))
-            if self.fw.enabled:
-                self.servos.command(np.asarray(self.fw.pulses_us, float))
-        self.servos.advance_to(t)
-        self.fw.advance_to(_ms(t))
+        self._period_k = run_firmware_until(self.fw, self.servos, self._period_k, t)
         self._t_world = t
 
     # ---- the pty ----
@@ -373,16 +384,7 @@ class RealtimeSimTarget:
             fd = self.pty.master_fd
             r, _, _ = select.select([fd], [], [], max(0.0, next_p - t))
             with self._lock:
-                t = self.now()
-                while (self._period_k + 1) * SERVO_PERIOD_S <= t:
-                    self._period_k += 1
-                    tp = self._period_k * SERVO_PERIOD_S
-                    self.servos.advance_to(tp)
-                    self.fw.advance_to(_ms(tp))
-                    if self.fw.enabled:
-                        self.servos.command(np.asarray(self.fw.pulses_us, float))
-                self.servos.advance_to(t)
-                self.fw.advance_to(_ms(t))
+                self._period_k = run_firmware_until(self.fw, self.servos, self._period_k, self.now())
                 if r:
                     data = self.pty.read()
                     if data:

@@ -12,13 +12,13 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 from pathlib import Path
 from typing import Any, Mapping
 
 import yaml
 
 from ..config import Config, ConfigError, _UniqueKeyLoader, parse_config
+from ..fileio import atomic_write
 
 GAIN_KEYS = ("lambda0", "lambda_inf", "slope")
 
@@ -168,30 +168,7 @@ def candidate(path: str | os.PathLike, gains: Mapping[str, Any]) -> tuple[str, C
 
 def write_atomic(path: str | os.PathLike, text: str) -> None:
     """Replace the file's contents atomically, keeping its permission bits."""
-    p = Path(path)
-    mode = p.stat().st_mode & 0o7777 if p.exists() else 0o644
-    fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=f".{p.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, mode)
-        os.replace(tmp, p)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-    try:
-        dfd = os.open(p.parent, os.O_RDONLY)
-        try:
-            os.fsync(dfd)
-        finally:
-            os.close(dfd)
-    except OSError:
-        pass
+    atomic_write(path, text)
 
 
 def save_gains(path: str | os.PathLike, gains: Mapping[str, Any]) -> Config:
