@@ -13,30 +13,13 @@ from gimbal_vbac.config import SIM_CONFIG, load_config, replace_in
 from gimbal_vbac.kinematics import rotation_angle
 from gimbal_vbac.modes.dct import DctController, dct_basis, dct_report, zigzag_indices
 from gimbal_vbac.sim import SimWorld
+from gimbal_vbac.sim.scene import low_texture_scene
 from gimbal_vbac.sim.servos import ServoModel
 from gimbal_vbac.vision import CornerDetector, Downsampler, FeatureTracker, LockError
 
 CFG = load_config(SIM_CONFIG)
 CAM = load_calibration(CFG.calibration.file).scaled_to(CFG.camera.width, CFG.camera.height)
 Q_HOME = np.radians(CFG.kinematics.home_deg)
-
-
-def low_texture_scene(size=2048, seed=3):
-    """A wall with a soft gradient, 14 broad Gaussian blobs (sigma 60-160 texels, about 6-16
-    deg at the camera) and three small dark dots near the centre: the dots are the only
-    corners, and they are strong enough that nothing else passes the relative quality test."""
-    rng = np.random.default_rng(seed)
-    yy, xx = np.mgrid[0:size, 0:size].astype(np.float32)
-    img = 90 + 40 * (xx / size) + 25 * (yy / size)
-    for _ in range(14):
-        cx, cy = rng.uniform(0, size, 2)
-        s, a = rng.uniform(60, 160), rng.uniform(-60, 60)
-        img += a * np.exp(-((xx - cx) ** 2 + (yy - cy) ** 2) / (2 * s * s))
-    c = size / 2
-    for i in range(3):
-        ang = 2 * math.pi * i / 3
-        cv2.circle(img, (int(c + 120 * math.cos(ang)), int(c + 90 * math.sin(ang))), 5, 30.0, -1)
-    return np.clip(img, 0, 255).astype(np.uint8)
 
 
 @pytest.fixture(scope="module")

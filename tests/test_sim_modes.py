@@ -16,7 +16,7 @@ import pytest
 from gimbal_vbac.config import SIM_CONFIG, load_config
 from gimbal_vbac.runner import simulate, sim_config
 
-from test_modes_dct import low_texture_scene
+from gimbal_vbac.sim.scene import low_texture_scene
 
 REPO = Path(__file__).resolve().parents[1]
 CFG = load_config(SIM_CONFIG)

@@ -105,6 +105,43 @@ def plot(results: dict, path: str) -> None:
     print(f"plot written to {path}")
 
 
+MODE_RUNS = (
+    # (label, mode, seconds, motion, low-texture scene, simulate() keywords)
+    ("slew 40 deg", "slew", 4.0, "still", False, {"slew_yaw_deg": 40.0}),
+    ("dct from 5 deg (low texture)", "dct", 3.0, "still", True, {"initial_offset_deg": 5.0}),
+    ("hold from 5 deg (low texture)", "hold", 3.0, "still", True, {"initial_offset_deg": 5.0}),
+    ("centre, still base", "centre", 5.0, "still", False, {}),
+    ("centre, handheld base", "centre", 10.0, "handheld", False, {}),
+)
+MODE_FIELDS = {"slew": ("slew_time_s", "planned_time_s", "final_error_deg", "overshoot_deg"),
+               "dct": ("final_error_deg", "iterations"), "hold": ("final_error_deg", "final_state"),
+               "centre": ("centre_error_px_rms",)}
+
+
+def _run_mode(job) -> dict:
+    """One mode run (issue 9) through the same simulate() as `gimbal-vbac sim --mode`."""
+    import os
+    import tempfile
+    import cv2
+    cv2.setNumThreads(1)
+    from gimbal_vbac.config import load_config, replace_in
+    from gimbal_vbac.logsetup import setup_logging
+    from gimbal_vbac.runner import sim_config, simulate
+    from gimbal_vbac.sim.scene import low_texture_scene
+    setup_logging("ERROR")
+    config, label, mode, duration, motion, low_tex, kw, seed, proc_ms = job
+    scene = None
+    if low_tex:
+        scene = os.path.join(tempfile.mkdtemp(prefix="bench-scene-"), "low_texture.png")
+        cv2.imwrite(scene, low_texture_scene())
+    cfg = sim_config(load_config(config), duration_s=duration, motion=motion, seed=seed,
+                     mode=mode, scene=scene)
+    if proc_ms is not None:
+        cfg = replace_in(cfg, "sim.processing_ms", proc_ms)
+    rep = asyncio.run(simulate(cfg, **kw)).report
+    return {"label": label, "mode": mode, "report": rep}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--config", default=str(SIM_CONFIG), help="sim config (latency model, gains)")
@@ -114,6 +151,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--processing-ms", type=float, default=None,
                     help="sim.processing_ms (default: measured by a calibration run)")
     ap.add_argument("--plot", metavar="FILE.png", help="plot the error traces (matplotlib)")
+    ap.add_argument("--no-modes", action="store_true",
+                    help="skip the control-mode runs (slew, dct, centre)")
     args = ap.parse_args(argv)
     if args.plot:
         try:
@@ -141,6 +180,8 @@ def main(argv: list[str] | None = None) -> int:
         jobs = [(args.config, sc, law, args.duration, args.seed, proc_ms)
                 for sc in SCENARIOS for law in LAWS]
         out = pool.map(_run, jobs, chunksize=1)
+        mode_out = [] if args.no_modes else pool.map(
+            _run_mode, [(args.config, *m, args.seed, proc_ms) for m in MODE_RUNS], chunksize=1)
     results = {(r["profile"], r["law"]): r for r in out}
 
     r0 = out[0]["report"]
@@ -181,6 +222,13 @@ def main(argv: list[str] | None = None) -> int:
     print("targets:")
     for text, ok in checks:
         print(f"  {'PASS' if ok else 'MISS'}  {text}")
+    if mode_out:
+        print("control modes (issue 9), same latency model:")
+        for m in mode_out:
+            rep = m["report"]
+            fields = ", ".join(f"{k} {rep.get(k):.3f}" if isinstance(rep.get(k), float)
+                               else f"{k} {rep.get(k)}" for k in MODE_FIELDS[m["mode"]])
+            print(f"  {m['label']:<32} {fields}")
     if args.plot:
         plot(results, args.plot)
     print(json.dumps(summary))

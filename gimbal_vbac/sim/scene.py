@@ -231,3 +231,21 @@ def make_scene(image: str | os.PathLike | np.ndarray | None, half_size_m: float,
         tex = cv2.pyrDown(tex)
         s *= 2.0  # pyrDown halves (rounding up) each side; the texel pitch doubles
     return Scene(np.ascontiguousarray(tex), s, half_size_m, os.fspath(image))
+
+
+def low_texture_scene(size: int = 2048, seed: int = 3) -> np.ndarray:
+    """A scene where corners are scarce (for the DCT mode: its tests and benchmark): a wall with a soft gradient, 14 broad Gaussian blobs (sigma 60-160 texels, about 6-16
+    deg at the camera) and three small dark dots near the centre: the dots are the only
+    corners, and they are strong enough that nothing else passes the relative quality test."""
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[0:size, 0:size].astype(np.float32)
+    img = 90 + 40 * (xx / size) + 25 * (yy / size)
+    for _ in range(14):
+        cx, cy = rng.uniform(0, size, 2)
+        s, a = rng.uniform(60, 160), rng.uniform(-60, 60)
+        img += a * np.exp(-((xx - cx) ** 2 + (yy - cy) ** 2) / (2 * s * s))
+    c = size / 2
+    for i in range(3):
+        ang = 2 * math.pi * i / 3
+        cv2.circle(img, (int(c + 120 * math.cos(ang)), int(c + 90 * math.sin(ang))), 5, 30.0, -1)
+    return np.clip(img, 0, 255).astype(np.uint8)
