@@ -9,52 +9,32 @@ Gains, damping, depth, L and cMe come from the config file; flags override the s
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 
 import numpy as np
 
+from .cliargs import finite_float, positive_int
 from .config import DEFAULT_CONFIG, ConfigError, load_config
 from .ibvs import AdaptiveGain, simulate_kinematic_loop
 from .kinematics import homogeneous, rpy_deg_to_matrix
-
-
-def _finite_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
-    return value
 
 
 def _offset(text: str) -> tuple[float, float, float]:
     parts = text.split(",")
     if len(parts) != 3:
         raise argparse.ArgumentTypeError(f"expected YAW,PITCH,ROLL in degrees, got {text!r}")
-    values = tuple(_finite_float(p) for p in parts)
+    values = tuple(finite_float(p) for p in parts)
     if any(abs(v) > 60 for v in values):
         raise argparse.ArgumentTypeError(f"expected offsets within +-60 deg, got {text!r}")
     return values  # type: ignore[return-value]
-
-
-def _positive_int(text: str) -> int:
-    try:
-        n = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if n <= 0:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return n
 
 
 def add_demo_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", default=str(DEFAULT_CONFIG), help="config file (gains, kinematics)")
     p.add_argument("--offset-deg", type=_offset, default=(20.0, 0.0, 0.0), metavar="Y,P,R",
                    help="start offset of the joints from home, degrees (default 20,0,0)")
-    p.add_argument("--steps", type=_positive_int, default=120, help="frames to simulate (default 120)")
-    p.add_argument("--every", type=_positive_int, default=5, help="print every N-th frame (default 5)")
+    p.add_argument("--steps", type=positive_int, default=120, help="frames to simulate (default 120)")
+    p.add_argument("--every", type=positive_int, default=5, help="print every N-th frame (default 5)")
 
 
 def run_demo(args: argparse.Namespace) -> int:

@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from .camera_model import CalibrationError, load_calibration
+from .cliargs import degrees, positive_float
 from .clock import MonotonicClock, VirtualClock
 from .config import (DEFAULT_CONFIG, SIM_CONFIG, Config, ConfigError, config_to_dict,
                      load_config, replace_in)
@@ -46,32 +47,6 @@ class UsageError(Exception):
 
 
 # ------------------------------------------------------------------------------ helpers
-
-def _positive_float(name: str):
-    def parse(text: str) -> float:
-        try:
-            v = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}") from None
-        if not (math.isfinite(v) and v > 0):
-            raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}")
-        return v
-    parse.__name__ = name
-    return parse
-
-
-def _float(name: str):
-    def parse(text: str) -> float:
-        try:
-            v = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a number of degrees, got {text!r}") from None
-        if not math.isfinite(v):
-            raise argparse.ArgumentTypeError(f"expected a finite number of degrees, got {text!r}")
-        return v
-    parse.__name__ = name
-    return parse
-
 
 def _seed(text: str) -> int:
     try:
@@ -540,7 +515,7 @@ def add_cli(sub) -> None:
                                    "camera, simulated firmware behind a real pty. Virtual clock "
                                    "(deterministic for a seed) unless --realtime.")
     p.add_argument("--config", default=str(SIM_CONFIG), help=f"config file (default {SIM_CONFIG})")
-    p.add_argument("--duration", type=_positive_float("duration"), metavar="S",
+    p.add_argument("--duration", type=positive_float, metavar="S",
                    help="simulated seconds (default sim.duration_s)")
     p.add_argument("--scene", metavar="PATH", help="scene image (PNG/JPEG); default built-in texture")
     p.add_argument("--motion", metavar="NAME|CSV",
@@ -550,11 +525,11 @@ def add_cli(sub) -> None:
                    help="control law (default control.law)")
     p.add_argument("--mode", choices=MODES,
                    help="control mode (default control.mode; docs/modes.md)")
-    p.add_argument("--slew-yaw-deg", type=_float("slew-yaw-deg"), metavar="D",
+    p.add_argument("--slew-yaw-deg", type=degrees, metavar="D",
                    help="slew mode: save the start view, point the gimbal away by D deg of yaw, "
                         "slew back (report: slew_time_s, planned_time_s, final_error_deg, "
                         "overshoot_deg)")
-    p.add_argument("--initial-offset-deg", type=_float("initial-offset-deg"), metavar="D",
+    p.add_argument("--initial-offset-deg", type=degrees, metavar="D",
                    help="start the gimbal D deg (yaw) off the reference pose (home); the "
                         "report's final_error_deg is to that pose (dct servos to its view)")
     p.add_argument("--realtime", action="store_true", help="run at wall-clock pace (demos, UI)")
