@@ -61,7 +61,8 @@ READ_SLICE_S = 0.25
 # Homing speed of the host-side slew to the home pose (the firmware slews too).
 HOME_SPEED_RAD_S = math.radians(90.0)
 HOME_DONE_RAD = math.radians(0.2)
-# Preview for the UI: small and at most 10 Hz, so the loop never pays for the display.
+# Display-only telemetry (preview image, latency p95): small and refreshed at most at 10 Hz,
+# so the loop never pays for the display.
 PREVIEW_SIZE = (80, 60)
 PREVIEW_PERIOD_S = 0.1
 LATENCY_WINDOW = 90          # frames (~2 s at 45 fps) for the p95 latency
@@ -127,7 +128,6 @@ class Controller:
         self._commands: deque[tuple[Command, asyncio.Future]] = deque()
         self._executor = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="grab")
         self._t_prev_capture: Optional[float] = None
-        self._t_last_frame_wall = None
         self._last_frame_t: Optional[float] = None
         self._camera_ok = True
         self._link_was_up = False
@@ -140,6 +140,7 @@ class Controller:
         self._loop_dt = deque(maxlen=45)
         self._last_preview_t = -math.inf
         self._preview: Optional[np.ndarray] = None
+        self._latency_p95 = math.nan
         self._clock_sync = FirmwareClockSync()
         self._last_status_t: Optional[float] = None
         self._last_out: Optional[ControlOutput] = None
@@ -432,9 +433,12 @@ class Controller:
         self._index_prev = frame.index
         st.frames += 1
         st.t_last_frame = frame.t_capture_s
-        dt = (frame.t_capture_s - self._t_prev_capture) if self._t_prev_capture is not None \
-            else 1.0 / self.cfg.camera.fps
-        dt = min(max(dt, 1e-4), 0.5)
+        if self._t_prev_capture is not None:
+            period = frame.t_capture_s - self._t_prev_capture
+            self._loop_dt.append(period)            # for the smoothed loop rate in telemetry
+        else:
+            period = 1.0 / self.cfg.camera.fps
+        dt = min(max(period, 1e-4), 0.5)
         self._t_prev_capture = frame.t_capture_s
 
         res = self.tracker.update(frame)
@@ -872,18 +876,16 @@ class Controller:
                           stage_ms: Optional[dict] = None) -> None:
         now = self.clock.now()
         prev = self._snap
-        if frame is not None:
-            if self._t_last_frame_wall is not None:
-                self._loop_dt.append(frame.t_capture_s - self._t_last_frame_wall)
-            self._t_last_frame_wall = frame.t_capture_s
-        loop_hz = (len(self._loop_dt) / sum(self._loop_dt)) if self._loop_dt and sum(self._loop_dt) > 0 else 0.0
-        preview = self._preview
+        span = sum(self._loop_dt)
+        loop_hz = len(self._loop_dt) / span if span > 0 else 0.0
         if frame is not None and now - self._last_preview_t >= PREVIEW_PERIOD_S:
+            # The display-only figures (preview image, latency p95) at the UI's rate at most:
+            # the percentile alone cost as much per frame as half the control law.
             self._last_preview_t = now
-            preview = cv2.resize(frame.image, PREVIEW_SIZE, interpolation=cv2.INTER_AREA)
-            self._preview = preview
+            self._preview = cv2.resize(frame.image, PREVIEW_SIZE, interpolation=cv2.INTER_AREA)
+            self._latency_p95 = float(np.percentile(self._latency, 95)) if self._latency else math.nan
+        preview, p95 = self._preview, self._latency_p95
         link = self._link_status()
-        p95 = float(np.percentile(self._latency, 95)) if self._latency else math.nan
         o = out or self._last_out
         r = res
         pts = des = None
