@@ -6,7 +6,6 @@ firmware, the rendered camera and the servo physics; only time is virtual.
 
 import asyncio
 import json
-import os
 import signal
 import subprocess
 import sys
