@@ -150,6 +150,13 @@ def _unknown_key(key: str, allowed, where: str = "") -> ProtocolError:
     return ProtocolError(f"{where}{key}", f"unknown key{hint}")
 
 
+def _reject_unknown_keys(args: dict, allowed, where: str = "args.") -> None:
+    """Raise for the first key of ``args`` not in ``allowed`` (with a "did you mean")."""
+    for k in args:
+        if k not in allowed:
+            raise _unknown_key(k, tuple(allowed), where)
+
+
 def _is_number(x: Any) -> bool:
     return isinstance(x, (int, float)) and not isinstance(x, bool)
 
@@ -163,9 +170,7 @@ def validate_gains(args: Any, field_prefix: str = "args") -> GainConfig:
     if not isinstance(args, dict):
         raise ProtocolError(field_prefix, f"expected an object with {_quote_list(GAIN_KEYS)}, "
                                           f"got {_got(args)}")
-    for k in args:
-        if k not in GAIN_KEYS:
-            raise _unknown_key(k, GAIN_KEYS, f"{field_prefix}.")
+    _reject_unknown_keys(args, GAIN_KEYS, f"{field_prefix}.")
     for k in GAIN_KEYS:
         if k not in args:
             raise ProtocolError(f"{field_prefix}.{k}", "missing required key")
@@ -196,9 +201,7 @@ def _validate_args(kind: CommandKind, args: Any) -> dict[str, Any]:
         g = validate_gains(args)
         return {k: getattr(g, k) for k in GAIN_KEYS}
     if kind in NAME_ARG_KINDS:
-        for k in args:
-            if k != "name":
-                raise _unknown_key(k, ("name",), "args.")
+        _reject_unknown_keys(args, ("name",))
         name = args.get("name")
         if name is None:
             raise ProtocolError("args.name", "missing required key")
@@ -208,9 +211,7 @@ def _validate_args(kind: CommandKind, args: Any) -> dict[str, Any]:
                                              f"got {_got(name)}")
         return {"name": name}
     if kind is CommandKind.SET_MODE:
-        for k in args:
-            if k != "mode":
-                raise _unknown_key(k, ("mode",), "args.")
+        _reject_unknown_keys(args, ("mode",))
         if "mode" not in args:
             raise ProtocolError("args.mode", f"missing required key (one of {_quote_list(MODE_NAMES)})")
         mode = args["mode"]
@@ -221,9 +222,7 @@ def _validate_args(kind: CommandKind, args: Any) -> dict[str, Any]:
                                              f"got {_got(mode)}{hint}")
         return {"mode": mode}
     if kind is CommandKind.SELECT_TARGET:
-        for k in args:
-            if k != "rect_px":
-                raise _unknown_key(k, ("rect_px",), "args.")
+        _reject_unknown_keys(args, ("rect_px",))
         rect = args.get("rect_px")
         if rect is None:
             return {}                                   # the whole feature cluster
