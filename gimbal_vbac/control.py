@@ -32,8 +32,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from .config import Config
-from .ibvs import (AdaptiveGain, _damped_pinv, _integrate_setpoint, _interaction_into,
-                   feature_jacobian, integrate_setpoint, interaction_for)
+from .ibvs import (AdaptiveGain, _damped_ls_step, _integrate_setpoint, feature_jacobian,
+                   integrate_setpoint, interaction_for)
 from .kinematics import _ee_jacobian_into, ee_jacobian, homogeneous, rpy_deg_to_matrix, velocity_twist
 
 LAWS = ("proportional", "feedforward", "pid")
@@ -86,7 +86,9 @@ class ServoModel:
     def reset(self, q_rad: np.ndarray, t_s: float) -> None:
         q = np.array(q_rad, dtype=float)
         # commands: (t_act, q, rate); the first one is the state we start from
-        self._cmds: deque[tuple[float, np.ndarray, np.ndarray]] = deque([(float(t_s), q.copy(), np.zeros(3))])
+        # (t_act, q, rate, rate != 0): the flag saves a numpy reduction per propagated segment
+        self._cmds: deque[tuple[float, np.ndarray, np.ndarray, bool]] = deque(
+            [(float(t_s), q.copy(), np.zeros(3), False)])
         self._t = float(t_s)
         self._q = q.copy()
         self._samples: deque[tuple[float, np.ndarray]] = deque([(self._t, q.copy())])
@@ -98,19 +100,25 @@ class ServoModel:
         (it extrapolates from then); without, the average time it reaches the servo."""
         rate = np.zeros(3) if rate_rad_s is None else np.array(rate_rad_s, dtype=float)
         t_act = t_write_s + (self.transport_s if self._grid is not None else self.delay_s)
-        self._cmds.append((t_act, np.array(q_target_rad, dtype=float), rate))
+        # the link is FIFO: a later setpoint never acts before an earlier one (the times stay
+        # sorted even when the clock sync switches the delay model; the searches rely on it)
+        t_act = max(t_act, self._cmds[-1][0])
+        self._cmds.append((t_act, np.array(q_target_rad, dtype=float), rate, bool(rate.any())))
 
     def _held_target(self, t_p: float) -> np.ndarray:
         """Target the firmware computes at period end t_p: the latest setpoint received by
         then, extrapolated to t_p (capped)."""
-        active = self._cmds[0]
-        for c in self._cmds:
-            if c[0] <= t_p + 1e-9:
-                active = c
-            else:
-                break
-        t_act, q_c, rate = active
+        t_act, q_c, rate, _ = self._cmds[self._active_index(t_p + 1e-9)]
         return q_c + rate * min(max(t_p - t_act, 0.0), self.cap_s)
+
+    def _active_index(self, t: float) -> int:
+        """Index of the latest command active at ``t`` (0 if none is yet). Searched from the
+        newest: the queries are at most a frame or two old, the history holds ~1 s."""
+        cmds = self._cmds
+        i = len(cmds) - 1
+        while i > 0 and cmds[i][0] > t:
+            i -= 1
+        return i
 
     def _propagate(self, q: np.ndarray, t: float, t_end: float) -> np.ndarray:
         if self._grid is not None:
@@ -133,15 +141,13 @@ class ServoModel:
 
     def _propagate_continuous(self, q: np.ndarray, t: float, t_end: float) -> np.ndarray:
         cmds = self._cmds
-        i = 0
-        while i + 1 < len(cmds) and cmds[i + 1][0] <= t:
-            i += 1
+        i = self._active_index(t)
         tau = self.lag_s
         while t < t_end:
-            t_act, q_c, rate = cmds[i]
+            t_act, q_c, rate, moving = cmds[i]
             t_next_cmd = cmds[i + 1][0] if i + 1 < len(cmds) else math.inf
             ramp_end = t_act + self.cap_s
-            ramping = t < ramp_end and bool(rate.any())
+            ramping = moving and t < ramp_end
             seg_end = min(t_end, t_next_cmd, ramp_end) if ramping else min(t_end, t_next_cmd)
             h = seg_end - t
             r0 = q_c + rate * min(t - t_act, self.cap_s)      # target at the segment start
@@ -183,6 +189,66 @@ class ServoModel:
         return self.at(t_from_s + horizon_s)
 
 
+def _inv_spd_small(A: np.ndarray) -> np.ndarray:
+    """Inverse of a symmetric positive definite 2x2 or 3x3 matrix by cofactors.
+
+    Why by hand: np.linalg.inv spends ~8 us a call on wrapping and type checks for 9
+    numbers; the fit's normal matrix is well conditioned (see _update_disturbance)."""
+    if A.shape == (2, 2):
+        (a, b), (_, d) = A.tolist()
+        det = a * d - b * b
+        return np.array([[d, -b], [-b, a]]) / det
+    (a, b, c), (_, d, e), (_, _, f) = A.tolist()
+    c00, c01, c02 = d * f - e * e, c * e - b * f, b * e - c * d
+    c11, c12, c22 = a * f - c * c, b * c - a * e, a * d - b * b
+    det = a * c00 + b * c01 + c * c02
+    return np.array([[c00, c01, c02], [c01, c11, c12], [c02, c12, c22]]) / det
+
+
+class _SampleWindow:
+    """Time-stamped samples (t, x) of a sliding window in one preallocated buffer.
+
+    ``t`` (n,) and ``q`` (n, dim) are views of the live samples, oldest first: the disturbance
+    fit reads them as arrays without stacking a list every frame. Appending past the end
+    moves the live window to the front (amortised O(1)); the buffer doubles when full."""
+
+    def __init__(self, dim: int, capacity: int = 64):
+        self._t = np.empty(capacity)
+        self._q = np.empty((capacity, dim))
+        self._start = 0
+        self._end = 0
+
+    def __len__(self) -> int:
+        return self._end - self._start
+
+    @property
+    def t(self) -> np.ndarray:
+        return self._t[self._start:self._end]
+
+    @property
+    def q(self) -> np.ndarray:
+        return self._q[self._start:self._end]
+
+    def append(self, t: float, x: np.ndarray) -> None:
+        if self._end == len(self._t):
+            n = len(self)
+            if n == len(self._t):                           # full: grow
+                self._t = np.concatenate([self._t, np.empty(n)])
+                self._q = np.concatenate([self._q, np.empty_like(self._q)])
+            else:
+                self._t[:n] = self._t[self._start:self._end]
+                self._q[:n] = self._q[self._start:self._end]
+                self._start, self._end = 0, n
+        self._t[self._end] = t
+        self._q[self._end] = x
+        self._end += 1
+
+    def drop_before(self, t_min: float, keep: int) -> None:
+        """Drop samples older than ``t_min``, but keep at least the newest ``keep``."""
+        while self._end - self._start > keep and self._t[self._start] < t_min:
+            self._start += 1
+
+
 class ControlCore:
     """One instance per controller. Call :meth:`reset` at lock, :meth:`step` per frame."""
 
@@ -217,6 +283,7 @@ class ControlCore:
         self.servo = ServoModel(self.home_rad, 0.0, delay_s=ff.actuation_delay_s,
                                 lag_s=ff.servo_lag_s)
         self._eJe = np.zeros((6, 3))
+        self._ls_work = np.empty((0, 8))             # scratch of _damped_ls_step
         self.reset(self.home_rad, 0.0)
 
     # ---------------------------------------------------------------- state
@@ -235,7 +302,7 @@ class ControlCore:
         self._ff_rate = np.zeros(3)     # filtered disturbance-cancelling joint rate q_dot*, rad/s
         self._ff_accel = np.zeros(3)    # its derivative, rad/s^2
         self._qstar_filt = self.q_cmd.copy()
-        self._qstar_hist: deque[tuple[float, np.ndarray]] = deque()
+        self._qstar_hist = _SampleWindow(3)
         self._qstar_var: np.ndarray | None = None        # q* measurement noise, rad^2
         self._pid_int = np.zeros(2)
         self._pid_prev: np.ndarray | None = None
@@ -272,21 +339,24 @@ class ControlCore:
             return self._pid_step(s, s_star, e, dt_s)
 
         q_exp = self.servo.at(t_exp)                      # joints when the image was exposed
-        L_hat = self._interaction(s, s_star)
-        J = L_hat @ (self.cVe @ _ee_jacobian_into(q_exp, self.L_m, self._eJe))
-        J_pinv = _damped_pinv(J, self.damping)
-        lam = self.gain._value(float(np.max(np.abs(e))))
+        # J^+ e for J = L_hat cVe eJe(q_exp), without forming J (ibvs._damped_ls_step)
+        M = self.cVe @ _ee_jacobian_into(q_exp, self.L_m, self._eJe)
+        if self._ls_work.shape[0] != s.shape[0]:
+            self._ls_work = np.empty((s.shape[0], 8))
+        dq_ls = _damped_ls_step(s, s_star, self.interaction, 1.0 / self.depth_m, M,
+                                self.damping, self._ls_work)
+        lam = self.gain._value(float(np.abs(e).max()))
         horizon = 0.0
         q_rate = np.zeros(3)
         if not self.ff_enabled:
-            q_dot = -lam * (J_pinv @ e)
+            q_dot = -lam * dq_ls
             q_new, at_limit = _integrate_setpoint(self.q_cmd, q_dot, dt_s, self.lower_rad,
                                                   self.upper_rad, self.max_speed_rad_s)
         else:
             # q* = the joint angles that would have cancelled the error at exposure time. It
             # moves only with the disturbance (our own motion cancels out through q_exp), so
             # its rate is q_dot* = -J^+ e_t, e_t = e_dot - J q_dot_servo (DESIGN section 3).
-            q_star = q_exp - J_pinv @ e
+            q_star = q_exp - dq_ls
             self._update_disturbance(q_star, t_exp)
             # Predict q* to when this setpoint acts: exposure -> now (camera and measured
             # pipeline latency) -> actuation (transport and half a servo period), led by the
@@ -317,20 +387,7 @@ class ControlCore:
         self.q_cmd = q_new
         self.q_rate = np.where(at_limit, 0.0, q_rate)
         return ControlOutput(q_new.copy(), q_dot, self.q_rate.copy(), at_limit, float(lam),
-                             float(np.linalg.norm(e)), horizon)
-
-    def _interaction(self, s: np.ndarray, s_star: np.ndarray) -> np.ndarray:
-        """L_hat (2N, 6) for control.interaction, one depth estimate (ibvs.interaction_for)."""
-        inv_z = 1.0 / self.depth_m
-        n2 = 2 * s.shape[0]
-        if self.interaction == "current":
-            return _interaction_into(s, inv_z, np.empty((n2, 6)))
-        if self.interaction == "desired":
-            return _interaction_into(s_star, inv_z, np.empty((n2, 6)))
-        L = _interaction_into(s, inv_z, np.empty((n2, 6)))
-        L += _interaction_into(s_star, inv_z, np.empty((n2, 6)))
-        L *= 0.5
-        return L
+                             math.sqrt(float(e @ e)), horizon)
 
     def _update_disturbance(self, q_star: np.ndarray, t_exp: float) -> None:
         """Estimate q*, its rate and acceleration at ``t_exp`` from the recent q* samples.
@@ -340,24 +397,25 @@ class ControlCore:
         noise rejection is set by the window length, 1 / (2 filter_hz) seconds (>= 4 frames).
         """
         hist = self._qstar_hist
-        hist.append((t_exp, q_star))
-        window = 0.5 / self.ff_filter_hz
-        while len(hist) > 4 and hist[0][0] < t_exp - window:
-            hist.popleft()
+        hist.append(t_exp, q_star)
+        hist.drop_before(t_exp - 0.5 / self.ff_filter_hz, keep=4)
         n = len(hist)
         if n < 3:
             self._qstar_filt = q_star.copy()
             self._ff_rate[:] = 0.0
             self._ff_accel[:] = 0.0
             return
-        tau = np.fromiter((h[0] - t_exp for h in hist), float, n)
-        Q = np.stack([h[1] for h in hist])                    # (n, 3)
         order = 2 if n >= 5 else 1
-        A = np.vander(tau, order + 1, increasing=True)        # columns 1, tau, tau^2
+        A = np.empty((n, order + 1))                          # columns 1, tau, tau^2
+        A[:, 0] = 1.0
+        np.subtract(hist.t, t_exp, out=A[:, 1])
+        if order == 2:
+            np.multiply(A[:, 1], A[:, 1], out=A[:, 2])
+        Q = hist.q                                            # (n, 3)
         # Normal equations: a 2x2/3x3 inverse, reused for the standard errors below (cheaper
         # than lstsq's SVD; the window's tau spread keeps A^T A well conditioned).
-        AtA_inv = np.linalg.inv(A.T @ A)
-        coef = AtA_inv @ (A.T @ Q)
+        AtA_inv = _inv_spd_small(A.T @ A)
+        coef = AtA_inv @ (A.T @ Q)                            # (order + 1, 3)
         # Shrink the derivatives by their significance: at rest they are pure measurement
         # noise, and extrapolating noise over the ~55 ms horizon is what makes cheap servos
         # jitter. A derivative b with standard error se is scaled by b^2 / (b^2 + 4 se^2):
@@ -366,16 +424,14 @@ class ControlCore:
         dof = n - (order + 1)
         if dof > 0:
             resid = Q - A @ coef
-            var = np.sum(resid * resid, axis=0) / dof
+            var = np.square(resid).sum(0) / dof
             self._qstar_var = var if self._qstar_var is None else 0.9 * self._qstar_var + 0.1 * var
         if self._qstar_var is not None:
-            cov_diag = np.diag(AtA_inv)                        # per unit noise variance
-            for i in range(1, order + 1):
-                se2 = cov_diag[i] * self._qstar_var
-                b2 = coef[i] * coef[i]
-                coef[i] = coef[i] * b2 / (b2 + 4.0 * se2 + 1e-30)
+            se2 = AtA_inv.diagonal()[1:, None] * self._qstar_var   # per derivative and joint
+            b2 = coef[1:] * coef[1:]
+            coef[1:] *= b2 / (b2 + 4.0 * se2 + 1e-30)
         self._qstar_filt = coef[0]
-        self._ff_rate = coef[1].copy()
+        self._ff_rate = coef[1]
         # (A cubic was tried: its extrapolation over the ~55 ms horizon amplifies the servo
         # ripple in q* enough to destabilise the loop; the quadratic is the measured best.)
         self._ff_accel = 2.0 * coef[2] if order == 2 else np.zeros(3)

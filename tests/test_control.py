@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from gimbal_vbac.config import SIM_CONFIG, load_config, replace_in
-from gimbal_vbac.control import ControlCore, ServoModel, rotation_error_deg
+from gimbal_vbac.control import ControlCore, ServoModel, _inv_spd_small, _SampleWindow, rotation_error_deg
 from gimbal_vbac.ibvs import _project, _target_points
 from gimbal_vbac.kinematics import (forward_kinematics, homogeneous, invert_homogeneous, rotation_angle,
                                    rpy_deg_to_matrix, so3_exp)
@@ -173,6 +173,69 @@ def test_servo_model_ramp_and_cap():
     np.testing.assert_allclose(m.advance(t), expected, rtol=1e-9)
     # after the cap the target stops at b * 0.06 and the joint settles there
     np.testing.assert_allclose(m.advance(1.0), b * 0.06, rtol=1e-6)
+
+
+def test_servo_model_commands_act_in_write_order():
+    """A setpoint written later never acts earlier, even when the delay model shrinks
+    (the clock sync switches from the average delay to the measured transport)."""
+    m = ServoModel(np.zeros(3), 0.0, delay_s=0.010, lag_s=0.0)
+    m.command(0.000, np.full(3, 1.0))              # acts at 0.010
+    m.set_period_grid(0.0, 0.020, transport_s=0.001)
+    m.command(0.005, np.full(3, 2.0))              # would act at 0.006: held back to 0.010
+    np.testing.assert_allclose(m.at(0.008), 0.0)
+    # at 0.010 both are active: the later one wins, as the firmware's latest-wins setpoint
+    m.clear_period_grid()
+    np.testing.assert_allclose(m.advance(0.012), 2.0)
+
+
+def test_servo_model_history_queries_match_fresh_propagation():
+    """at() into the past, from the newest-first search of the history, equals propagating
+    a fresh model that saw only the commands up to then."""
+    rng = np.random.default_rng(4)
+    m = ServoModel(np.zeros(3), 0.0, delay_s=0.010, lag_s=0.02)
+    writes = []
+    t = 0.0
+    for k in range(120):
+        t += 1 / 45
+        q, r = rng.normal(0, 0.3, 3), rng.normal(0, 0.5, 3)
+        m.command(t, q, r)
+        writes.append((t, q, r))
+        m.advance(t + 0.001)
+    for t_query in (t - 0.5, t - 0.1, t - 0.03, t - 0.011):
+        fresh = ServoModel(np.zeros(3), 0.0, delay_s=0.010, lag_s=0.02)
+        for tw, q, r in writes:
+            if tw <= t_query:
+                fresh.command(tw, q, r)
+        np.testing.assert_allclose(m.at(t_query), fresh.advance(t_query), atol=1e-9)
+
+
+def test_inv_spd_small_matches_numpy():
+    rng = np.random.default_rng(2)
+    for n in (2, 3):
+        for _ in range(50):
+            B = rng.normal(size=(n + 3, n))
+            A = B.T @ B
+            np.testing.assert_allclose(_inv_spd_small(A), np.linalg.inv(A), rtol=1e-9,
+                                       atol=1e-12)
+
+
+def test_sample_window_keeps_order_across_compaction_and_growth():
+    """The preallocated window equals a plain list with the same drop rule, while it
+    compacts (start reaches the end of the buffer) and grows (more live samples than it
+    holds)."""
+    w = _SampleWindow(3, capacity=4)
+    ref: list[tuple[float, np.ndarray]] = []
+    for k in range(60):
+        t, x = 0.1 * k, np.array([k, 2 * k, 3 * k], float)
+        w.append(t, x)
+        ref.append((t, x))
+        keep = 3 if k < 20 or k > 45 else 10          # the live window grows past 4, then shrinks
+        w.drop_before(t - 0.25, keep=keep)
+        while len(ref) > keep and ref[0][0] < t - 0.25:
+            ref.pop(0)
+        assert len(w) == len(ref)
+        np.testing.assert_array_equal(w.t, [r[0] for r in ref])
+        np.testing.assert_array_equal(w.q, np.array([r[1] for r in ref]))
 
 
 def test_rotation_error_from_homography():

@@ -8,6 +8,7 @@ import pytest
 
 from gimbal_vbac.ibvs import (
     AdaptiveGain,
+    _damped_ls_step,
     damped_pinv,
     feature_jacobian,
     integrate_setpoint,
@@ -119,6 +120,31 @@ def test_damped_pinv_equals_svd_formula(shape):
     for mu in (1e-9, 1e-3, 0.1, 2.0):
         np.testing.assert_allclose(damped_pinv(J, mu), _svd_damped(J, mu), atol=1e-12)
     np.testing.assert_allclose(damped_pinv(J, 0.0), np.linalg.pinv(J), atol=1e-14)
+
+
+@pytest.mark.parametrize("choice", ["current", "desired", "mean"])
+def test_damped_ls_step_equals_explicit_pinv_times_error(choice):
+    """The control laws' fused J^+ e equals damped_pinv(L_hat cVe eJe) @ e for random poses,
+    mounts, depths and point counts, on both branches (normal equations and SVD)."""
+    rng = np.random.default_rng(len(choice))
+    work = np.empty((0, 8))
+    for _ in range(60):
+        n = int(rng.integers(3, 250))
+        s = rng.uniform(-0.6, 0.6, (n, 2))
+        s_star = s + rng.normal(0.0, 0.05, (n, 2))
+        q = np.array([rng.uniform(-1.5, 1.5), rng.uniform(0.2, 2.9), rng.uniform(-1.5, 1.5)])
+        cVe = velocity_twist(homogeneous(rpy_deg_to_matrix(*rng.uniform(-180, 180, 3)),
+                                         rng.normal(0.0, 0.05, 3)))
+        eJe = ee_jacobian(q, 0.03)
+        z = rng.uniform(0.5, 5.0)
+        e = (s - s_star).reshape(-1)
+        work = np.empty((n, 8)) if rng.random() < 0.5 else work   # reused or resized scratch
+        for mu in (0.0, 1e-9, 0.01, 1.0):       # 0 and 1e-9 take the SVD branch
+            expected = damped_pinv(feature_jacobian(interaction_for(choice, s, s_star, z),
+                                                    cVe, eJe), mu) @ e
+            got = _damped_ls_step(s, s_star, choice, 1.0 / z, cVe @ eJe, mu, work)
+            np.testing.assert_allclose(got, expected, rtol=1e-10,
+                                       atol=1e-12 * np.abs(expected).max())
 
 
 def test_damped_pinv_bounded_and_finite_as_sigma_goes_to_zero():
