@@ -18,6 +18,7 @@ Units follow the spec: pulses and offsets in ticks of 0.5 us, speeds in ticks/s,
 
 from __future__ import annotations
 
+import binascii
 import struct
 from dataclasses import dataclass, field
 from typing import ClassVar, Iterable, Union
@@ -94,51 +95,34 @@ class ProtocolError(ValueError):
 # Bytes: CRC and COBS
 # --------------------------------------------------------------------------------------------
 
-def _crc_table() -> tuple[int, ...]:
-    table = []
-    for byte in range(256):
-        crc = byte << 8
-        for _ in range(8):
-            crc = ((crc << 1) ^ 0x1021) if crc & 0x8000 else (crc << 1)
-        table.append(crc & 0xFFFF)
-    return tuple(table)
-
-
-_CRC_TABLE = _crc_table()
-
-
 def crc16_ccitt_false(data: bytes | bytearray | memoryview, crc: int = 0xFFFF) -> int:
     """CRC-16/CCITT-FALSE: poly 0x1021, init 0xFFFF, no reflection, no final XOR.
 
-    Check value: ``crc16_ccitt_false(b"123456789") == 0x29B1``.
+    Check value: ``crc16_ccitt_false(b"123456789") == 0x29B1``. The standard library's
+    ``binascii.crc_hqx`` is this CRC with a caller-given init (C, ~20x a Python table loop).
     """
-    for b in bytes(data):
-        crc = ((crc << 8) & 0xFFFF) ^ _CRC_TABLE[((crc >> 8) ^ b) & 0xFF]
-    return crc
+    return binascii.crc_hqx(data, crc)
 
 
 def cobs_encode(data: bytes | bytearray) -> bytes:
-    """COBS-encode ``data`` (output contains no 0x00; the caller appends the delimiter)."""
-    data = bytes(data)
+    """COBS-encode ``data`` (output contains no 0x00; the caller appends the delimiter).
+
+    Each run between zeros becomes (length + 1, run), runs of 254 non-zero bytes are split
+    off as (0xFF, 254 bytes). A final full block needs no trailing code byte (the form of
+    Cheshire & Baker and of Wikipedia's examples); decoders accept both.
+    """
+    runs = bytes(data).split(b"\x00")
+    last = len(runs) - 1
     out = bytearray()
-    block = bytearray()
-    for i, b in enumerate(data):
-        if b == 0:
-            out.append(len(block) + 1)
-            out += block
-            block.clear()
-        else:
-            block.append(b)
-            if len(block) == 254:
-                out.append(255)
-                out += block
-                block.clear()
-                if i == len(data) - 1:
-                    # A final full block needs no trailing code byte (the form of Cheshire &
-                    # Baker and of Wikipedia's examples); decoders accept both.
-                    return bytes(out)
-    out.append(len(block) + 1)
-    out += block
+    for k, run in enumerate(runs):
+        while len(run) >= 254:
+            out.append(255)
+            out += run[:254]
+            run = run[254:]
+            if not run and k == last:
+                return bytes(out)
+        out.append(len(run) + 1)
+        out += run
     return bytes(out)
 
 
