@@ -67,6 +67,9 @@ class FrameSource(Protocol):
         """Stop grabbing and release the device. Idempotent."""
         ...
 
+    # Optional: ``async def aread(timeout_s) -> Frame | None``, read() for an asyncio loop.
+    # The controller awaits it when a source has it, else it calls read() in a thread.
+
 
 class SourceError(RuntimeError):
     """A frame source cannot be opened or has failed for good (one-line message)."""

@@ -1,5 +1,6 @@
 """Frame sources: V4L2 grab thread against a fake capture, replay of folders and videos, factory."""
 
+import asyncio
 import dataclasses
 import itertools
 import logging
@@ -157,6 +158,46 @@ def test_read_wakes_on_new_frame(dev, started):
     dev.push(("frame", 7))
     t.join(3)
     assert got and got[0].image[0, 0] == 7
+
+
+def test_aread_wakes_the_loop_on_new_frame_times_out_and_ends_on_stop(dev, started):
+    """The loop-side read: a frame put while the loop awaits arrives (newest only, drops
+    counted as for read()); a timeout gives None; stop() ends a pending aread at once; a
+    cancelled aread leaves no waiter behind."""
+    src = started()
+
+    async def scenario():
+        loop = asyncio.get_running_loop()
+        pending = asyncio.ensure_future(src.aread(2.0))
+        await asyncio.sleep(0.05)
+        assert not pending.done()
+        dev.push(("frame", 7))
+        f = await asyncio.wait_for(pending, 3.0)
+        assert f.image[0, 0] == 7 and f.index == 0
+
+        dev.push(("frame", 1), ("frame", 2))          # both before the read: newest only
+        assert await loop.run_in_executor(None, wait_until, lambda: src.stats.captured == 3)
+        g = await src.aread(1.0)
+        assert (g.index, g.image[0, 0]) == (2, 2) and src.stats.dropped == 1
+
+        t0 = time.monotonic()
+        assert await src.aread(0.05) is None           # nothing newer: timeout
+        assert 0.04 <= time.monotonic() - t0 < 1.0
+
+        cancelled = asyncio.ensure_future(src.aread(5.0))
+        await asyncio.sleep(0.01)
+        cancelled.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await cancelled
+        assert src._slot._waiters == []
+
+        waiting = asyncio.ensure_future(src.aread(5.0))
+        await asyncio.sleep(0.01)
+        dev.unplugged = True                           # (so that stop() joins the grab thread fast)
+        src.stop()
+        assert await asyncio.wait_for(waiting, 0.5) is None
+
+    asyncio.run(scenario())
 
 
 def test_settings_asked_and_grant_logged(dev, started, caplog):

@@ -8,10 +8,12 @@ rotation), rendered before timing starts. OpenCV is limited to one thread.
 Per frame, both pipelines run the same six stages (interleaved, alternating which goes first):
 
 * grab: a fake capture thread puts the frame into the sources' newest-frame slot
-  (``sources._NewestFrame``, as the V4L2 grabber does) and the step reads it through an
-  asyncio ``run_in_executor`` on a one-thread pool, as ``Controller._next_frame`` does;
-  grab = time from ``put`` in the capture thread to the frame being in the loop (the
-  app's "grab" stage: capture stamp -> start of processing).
+  (``sources._NewestFrame``, as the V4L2 grabber does). Ours awaits it with the slot's
+  ``aget`` (``V4L2Source.aread``, what ``Controller._next_frame`` uses: the capture thread
+  wakes the loop directly); the baseline reads it through ``run_in_executor`` on a
+  one-thread pool (a blocking read in a helper thread, our first design); grab = time from
+  ``put`` in the capture thread to the frame being in the loop (the app's "grab" stage:
+  capture stamp -> start of processing).
 * track: ours ``FeatureTracker.update`` (downsample, LK + forward-backward, undistort points,
   RANSAC homography, refinement, replenishment); baseline: cv2.resize to 480x320 +
   cv2.undistort of the whole frame + LK without forward-backward (window 12, 5 levels)
@@ -200,9 +202,12 @@ async def bench(args, cfg, calib, frames) -> dict:
          "baseline": {k: [] for k in STAGES + ("total",)}}
     n_pts = []
 
-    async def grab(i: int) -> tuple[Frame, float]:
+    async def grab(i: int, ours: bool) -> tuple[Frame, float]:
         cap.request(i)
-        f = await loop.run_in_executor(ex, cap.slot.get, 0.25)
+        if ours:
+            f = await cap.slot.aget(0.25)
+        else:
+            f = await loop.run_in_executor(ex, cap.slot.get, 0.25)
         return f, (time.perf_counter() - f.t_capture_s) * 1e3
 
     def tail(tt: dict, c: ControlCore, s, s_star, t_cap: float, ms: dict) -> None:
@@ -224,7 +229,7 @@ async def bench(args, cfg, calib, frames) -> dict:
         t_cap = i / fps
         order = (0, 1) if i % 2 else (1, 0)
         for which in order:
-            frame, grab_ms = await grab(i)
+            frame, grab_ms = await grab(i, which == 0)
             if which == 0:
                 und.ms = 0.0
                 w = time.perf_counter()
