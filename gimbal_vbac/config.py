@@ -165,9 +165,11 @@ class TrackerConfig:
     window_px: int = opt(9, "LK window side in processing pixels (9 at 320x240 covers 18 capture "
                             "pixels; the patch refinement, not LK, sets the final accuracy).",
                          unit="px", ge=5, le=101)
-    pyramid_levels: int = opt(3, "LK pyramid levels above the base image.", ge=0, le=8)
-    max_iterations: int = opt(20, "LK iterations per level.", ge=1, le=1000)
-    epsilon: float = opt(0.03, "LK convergence threshold.", unit="px", gt=0, le=10)
+    pyramid_levels: int = opt(2, "LK pyramid levels above the base image (2 with a 9 px window "
+                                 "track ~28 px, 5-6 deg, per frame at 320x240).", ge=0, le=8)
+    max_iterations: int = opt(10, "LK iterations per level.", ge=1, le=1000)
+    epsilon: float = opt(0.1, "LK convergence threshold (the refinement sets the final accuracy; "
+                              "with refine_patch_px 0 use ~0.03).", unit="px", gt=0, le=10)
     fb_threshold_px: float = opt(1.0, "Forward-backward error above which a track is dropped.",
                                  unit="px", gt=0, le=100)
     ransac_threshold_px: float = opt(2.0, "RANSAC threshold for the LK tracks: of the frame-to-frame "

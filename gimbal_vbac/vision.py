@@ -911,11 +911,9 @@ class FeatureTracker:
         p = f.pts.reshape(-1, 2)
         H = None
         if H_ref2cur is not None:
-            try:
-                H = np.linalg.inv(H_ref2cur)
-                H /= H[2, 2]
-            except np.linalg.LinAlgError:
-                H = None
+            # (cv2.invert: the same LU inverse as np.linalg.inv at a fifth of the call cost)
+            ok, H = cv2.invert(H_ref2cur, flags=cv2.DECOMP_LU)
+            H = H / H[2, 2] if ok and H[2, 2] != 0 else None
         return TrackResult(index=index, t_capture_s=t_cap, ids=f.ids.copy(), xy_norm=f.xy.copy(),
                            xy_desired_norm=f.anchor[:, 0].copy(), px=self.down.to_capture(p),
                            H_cur_to_ref=H, n_inliers=int(n_inl), n_new=int(n_new),

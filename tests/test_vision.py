@@ -206,7 +206,8 @@ def test_occlusion_replenish_and_no_drift(view):
         if 10 <= i < 20:
             img[:, :320] = 30                                # a hand over the left half
         frames.append(img)
-    trk = tracker(tracker__redetect_below=70)
+    # (replenish below 85 of the 100: uncovering drops the 10-40 features on the occluder's edge)
+    trk = tracker(tracker__redetect_below=85)
     gt = GroundTruth(view, poses)
     results = run(trk, frames, gt)
     ref_ids = results[0][0].ids.copy()
