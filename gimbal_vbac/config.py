@@ -127,9 +127,12 @@ class CalibrationConfig:
 class ProcessingConfig:
     """Size the frames are tracked at; K is scaled from the calibration size to this."""
 
-    width: int = opt(320, "Processing width (an exact half of the capture width uses pyrDown).",
-                     unit="px", ge=16, le=8192)
+    width: int = opt(320, "Processing width.", unit="px", ge=16, le=8192)
     height: int = opt(240, "Processing height.", unit="px", ge=16, le=8192)
+    downsample: str = opt("area", "Capture -> processing resampler: 'area' (cv2.resize INTER_AREA, "
+                                  "a 2x2 mean for an exact half; 0.04 ms faster at 640x480) or "
+                                  "'pyrdown' (cv2.pyrDown, 5x5 Gaussian; exact halves only).",
+                          choices=("area", "pyrdown"))
 
 
 @dataclass(frozen=True)
@@ -783,6 +786,13 @@ def _cross_checks(cfg: Config) -> list[tuple[str, str]]:
             out.append((f"servos[{i}].center_pulse_us",
                         f"expected min_pulse_us < center_pulse_us < max_pulse_us, got "
                         f"{s.min_pulse_us:g} / {s.center_pulse_us:g} / {s.max_pulse_us:g}"))
+    p = cfg.processing
+    if p.downsample == "pyrdown" and (2 * p.width, 2 * p.height) != (cfg.camera.width,
+                                                                       cfg.camera.height):
+        out.append(("processing.downsample",
+                    f"expected 'area' unless processing is exactly half the capture size "
+                    f"({cfg.camera.width}x{cfg.camera.height} -> {p.width}x{p.height}); got "
+                    f"'pyrdown'"))
     g = cfg.control.gain
     if g.lambda_inf > g.lambda0:
         out.append(("control.gain.lambda_inf",

@@ -1,8 +1,8 @@
 """Vision front end: corner detection, LK tracking, homography lock and re-initialisation.
 
 Per frame (:meth:`FeatureTracker.update`), on the capture image downsampled to the
-processing size (``cv2.pyrDown`` for an exact half, else ``cv2.resize`` INTER_AREA; K is
-scaled to match, see :meth:`CameraModel.scaled_to`):
+processing size (``processing.downsample``: ``cv2.resize`` INTER_AREA by default, or
+``cv2.pyrDown`` for an exact half; K is scaled to match, see :meth:`CameraModel.scaled_to`):
 
 1. **flow**: pyramidal Lucas-Kanade from the previous frame (window, levels and termination
    from ``tracker.*``), then the backward pass for the forward-backward check. The backward
@@ -234,19 +234,31 @@ def similarity_2x2(p: np.ndarray, q: np.ndarray, threshold_px: float = 2.0) -> n
 class Downsampler:
     """Capture -> processing size into two alternating preallocated buffers.
 
-    An exact half uses cv2.pyrDown (pixel i of the result sits at 2i of the input, so K
-    scales by the plain ratio); any other size cv2.resize INTER_AREA (pixel centres map as
-    (i + 0.5) / s - 0.5). ``pixel_offset`` is that convention for CameraModel.scaled_to.
+    ``method`` (``processing.downsample``): "area" is cv2.resize INTER_AREA (pixel centres map
+    as (i + 0.5) / s - 0.5; for an exact half a 2x2 mean), "pyrdown" cv2.pyrDown, exact
+    halves only (pixel i of the result sits at 2i of the input, so K scales by the plain
+    ratio). ``pixel_offset`` is that convention for CameraModel.scaled_to. The same size
+    is passed through ("none").
+
+    The 2x2 mean is the default: half the cost of pyrDown's 5x5 Gaussian (0.04 vs 0.08 ms
+    at 640x480 here); the roll test's tracking error is within +-15 % either way (better
+    with sensor noise sigma = 1, worse without noise or with sigma = 2, docs/vision.md).
     """
 
-    def __init__(self, capture_size: tuple[int, int], processing_size: tuple[int, int]):
+    def __init__(self, capture_size: tuple[int, int], processing_size: tuple[int, int],
+                 method: str = "area"):
         self.capture_size = (int(capture_size[0]), int(capture_size[1]))
         self.processing_size = (int(processing_size[0]), int(processing_size[1]))
         cw, ch = self.capture_size
         pw, ph = self.processing_size
+        if method not in ("area", "pyrdown"):
+            raise ValueError(f"processing.downsample: expected 'area' or 'pyrdown', got {method!r}")
         if (pw, ph) == (cw, ch):
             self.method = "none"
-        elif 2 * pw == cw and 2 * ph == ch:
+        elif method == "pyrdown":
+            if (2 * pw, 2 * ph) != (cw, ch):
+                raise ValueError(f"processing.downsample: 'pyrdown' needs exactly half the "
+                                 f"capture size {cw}x{ch}, got {pw}x{ph}")
             self.method = "pyrdown"
         else:
             self.method = "resize"
@@ -449,7 +461,8 @@ class FeatureTracker:
                  tracker: TrackerConfig):
         self.cfg = tracker
         self.det_cfg = detector
-        self.down = Downsampler(capture_size, (processing.width, processing.height))
+        self.down = Downsampler(capture_size, (processing.width, processing.height),
+                                processing.downsample)
         self.camera_capture = camera.scaled_to(*self.down.capture_size)
         self.camera = self.camera_capture.scaled_to(*self.down.processing_size,
                                                     pixel_offset=self.down.pixel_offset)

@@ -404,10 +404,15 @@ def test_subpixel_corners_on_a_checkerboard(method):
 
 def test_downsampler_methods():
     img = np.random.default_rng(0).integers(0, 255, (480, 640), dtype=np.uint8)
-    d = Downsampler((640, 480), (320, 240))
+    d = Downsampler((640, 480), (320, 240), "pyrdown")
     a, b = d(img), d(img)
     assert d.method == "pyrdown" and a is not b and a.shape == (240, 320)
     np.testing.assert_array_equal(a, cv2.pyrDown(img))
+    # the default: an exact half is the 2x2 mean (rounded), pixel i centred at 2i + 0.5
+    h = Downsampler((640, 480), (320, 240))
+    assert h.method == "resize" and h.pixel_offset == 0.5
+    mean = img.reshape(240, 2, 320, 2).astype(float).mean(axis=(1, 3))
+    assert np.abs(h(img) - mean).max() <= 0.5
     same = Downsampler((640, 480), (640, 480))
     assert same.method == "none" and same(img) is img
     r = Downsampler((640, 480), (480, 320))
@@ -415,6 +420,23 @@ def test_downsampler_methods():
     p = np.array([[10.0, 20.0]])
     np.testing.assert_allclose(r.to_processing(r.to_capture(p)), p, atol=1e-5)
     np.testing.assert_allclose(d.to_capture(p), [[20.0, 40.0]])
+    np.testing.assert_allclose(h.to_capture(p), [[20.5, 40.5]])
+    with pytest.raises(ValueError, match="processing.downsample: 'pyrdown' needs exactly half"):
+        Downsampler((640, 480), (480, 320), "pyrdown")
+
+
+@pytest.mark.parametrize("method", ["area", "pyrdown"])
+def test_both_resamplers_track_the_roll_sequence(view, method):
+    """Either resampler meets the tracking limits on the roll test (sigma = 1 noise)."""
+    poses = roll_sequence(60)
+    rng = np.random.default_rng(7)
+    frames = [np.clip(view.render(R, s) + rng.normal(0, 1.0, (480, 640)), 0, 255).astype(np.uint8)
+              for R, s in poses]
+    trk = tracker(processing__downsample=method)
+    assert trk.down.method == ("resize" if method == "area" else "pyrdown")
+    gt = GroundTruth(view, poses)
+    err = np.concatenate([e for _, e in run(trk, frames, gt)[1:]])
+    assert np.median(err) <= 0.1 and np.percentile(err, 95) <= 0.5
 
 
 # ------------------------------------------------------------------------------- models
