@@ -272,6 +272,8 @@ class ControlCore:
         self.max_speed_rad_s = np.radians([s.max_speed_deg_s for s in cfg.servos])
         # one firmware tick (0.5 us of pulse, PROTOCOL.md section 3) as a joint angle, rad
         self.tick_rad = np.radians([0.5 / s.us_per_deg for s in cfg.servos])
+        self._tick_list = self.tick_rad.tolist()
+        self._max_speed_list = self.max_speed_rad_s.tolist()
         ff = c.feedforward
         self.ff_enabled = self.law == "feedforward"
         self.ff_filter_hz = ff.filter_hz
@@ -364,24 +366,35 @@ class ControlCore:
             # extrapolates the setpoint with the predicted rate until the next one arrives.
             horizon = (t_now_s - t_exp) + self.actuation_delay_s + self.servo.lag_s \
                 if self.latency_compensation else 0.0
-            q_star_pred = self._qstar_filt + self._ff_rate * horizon + 0.5 * self._ff_accel * horizon ** 2
-            q_rate = np.clip(self._ff_rate + self._ff_accel * horizon,
-                             -self.max_speed_rad_s, self.max_speed_rad_s)
             # Feed-forward: the previous setpoint carried on at its rate; feedback: the gap to
             # the predicted q*, closed at correction_gain (1/s). q* already holds the measured
             # error, so a bias in the servo estimate cancels; the lambda of the P law is not
             # used: the gap is mostly servo ripple and prediction noise, not the disturbance.
-            q_ff = self.q_cmd + (self.q_rate + 0.5 * self._ff_accel * dt_s) * dt_s
             beta = 1.0 - math.exp(-self.correction_gain * dt_s)
-            q_target = q_ff + beta * (q_star_pred - q_ff)
-            # Hysteresis of 3/4 of a firmware tick (0.5 us) per joint while the joint is
-            # (nearly) at rest: measurement noise must not dither the setpoint across a tick
-            # boundary, the servo would follow every flip (the proportional law's small
-            # corrections never reach a tick, which is why it is quiet at rest).
-            slow = np.abs(q_rate) * dt_s < self.tick_rad
-            q_target = np.where(slow & (np.abs(q_target - self.q_cmd) < 0.75 * self.tick_rad),
-                                self.q_cmd, q_target)
-            q_dot = (q_target - self.q_cmd) / dt_s
+            # Per joint in Python floats: on 3-vectors each numpy call (1-3 us) costs more than
+            # its arithmetic; this tail took ~0.06 ms a frame in the pipeline as array code.
+            h = horizon
+            q_prev = self.q_cmd.tolist()
+            rate_prev = self.q_rate.tolist()
+            filt, rate, accel = (self._qstar_filt.tolist(), self._ff_rate.tolist(),
+                                 self._ff_accel.tolist())
+            targets, rates = [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
+            for j in range(3):
+                q_star_pred = filt[j] + rate[j] * h + 0.5 * accel[j] * (h * h)
+                vmax = self._max_speed_list[j]
+                r = min(max(rate[j] + accel[j] * h, -vmax), vmax)
+                q_ff = q_prev[j] + (rate_prev[j] + 0.5 * accel[j] * dt_s) * dt_s
+                target = q_ff + beta * (q_star_pred - q_ff)
+                # Hysteresis of 3/4 of a firmware tick (0.5 us) while the joint is (nearly) at
+                # rest: measurement noise must not dither the setpoint across a tick boundary,
+                # the servo would follow every flip (the proportional law's small corrections
+                # never reach a tick, which is why it is quiet at rest).
+                tick = self._tick_list[j]
+                if abs(r) * dt_s < tick and abs(target - q_prev[j]) < 0.75 * tick:
+                    target = q_prev[j]
+                targets[j], rates[j] = target, r
+            q_rate = np.array(rates)
+            q_dot = (np.array(targets) - self.q_cmd) / dt_s
             q_new, at_limit = _integrate_setpoint(self.q_cmd, q_dot, dt_s, self.lower_rad,
                                                   self.upper_rad, self.max_speed_rad_s)
         self.q_cmd = q_new
