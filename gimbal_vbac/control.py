@@ -32,8 +32,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from .config import Config
-from .ibvs import (AdaptiveGain, _damped_ls_step, _integrate_setpoint, feature_jacobian,
-                   integrate_setpoint, interaction_for)
+from .ibvs import (AdaptiveGain, _damped_ls_step, _integrate_setpoint, _inv_spd_small,
+                   _ls_workspace, feature_jacobian, integrate_setpoint, interaction_for)
 from .kinematics import _ee_jacobian_into, ee_jacobian, homogeneous, rpy_deg_to_matrix, velocity_twist
 
 LAWS = ("proportional", "feedforward", "pid")
@@ -189,22 +189,6 @@ class ServoModel:
         return self.at(t_from_s + horizon_s)
 
 
-def _inv_spd_small(A: np.ndarray) -> np.ndarray:
-    """Inverse of a symmetric positive definite 2x2 or 3x3 matrix by cofactors.
-
-    Why by hand: np.linalg.inv spends ~8 us a call on wrapping and type checks for 9
-    numbers; the fit's normal matrix is well conditioned (see _update_disturbance)."""
-    if A.shape == (2, 2):
-        (a, b), (_, d) = A.tolist()
-        det = a * d - b * b
-        return np.array([[d, -b], [-b, a]]) / det
-    (a, b, c), (_, d, e), (_, _, f) = A.tolist()
-    c00, c01, c02 = d * f - e * e, c * e - b * f, b * e - c * d
-    c11, c12, c22 = a * f - c * c, b * c - a * e, a * d - b * b
-    det = a * c00 + b * c01 + c * c02
-    return np.array([[c00, c01, c02], [c01, c11, c12], [c02, c12, c22]]) / det
-
-
 class _SampleWindow:
     """Time-stamped samples (t, x) of a sliding window in one preallocated buffer.
 
@@ -285,7 +269,7 @@ class ControlCore:
         self.servo = ServoModel(self.home_rad, 0.0, delay_s=ff.actuation_delay_s,
                                 lag_s=ff.servo_lag_s)
         self._eJe = np.zeros((6, 3))
-        self._ls_work = np.empty((0, 8))             # scratch of _damped_ls_step
+        self._ls_work = _ls_workspace(0)             # scratch of _damped_ls_step
         self.reset(self.home_rad, 0.0)
 
     # ---------------------------------------------------------------- state
@@ -344,7 +328,7 @@ class ControlCore:
         # J^+ e for J = L_hat cVe eJe(q_exp), without forming J (ibvs._damped_ls_step)
         M = self.cVe @ _ee_jacobian_into(q_exp, self.L_m, self._eJe)
         if self._ls_work.shape[0] != s.shape[0]:
-            self._ls_work = np.empty((s.shape[0], 8))
+            self._ls_work = _ls_workspace(s.shape[0])
         dq_ls = _damped_ls_step(s, s_star, self.interaction, 1.0 / self.depth_m, M,
                                 self.damping, self._ls_work)
         lam = self.gain._value(float(np.abs(e).max()))

@@ -229,6 +229,29 @@ def _monomial_map(inv_z: float) -> np.ndarray:
     return T
 
 
+def _ls_workspace(n: int) -> np.ndarray:
+    """Scratch for :func:`_damped_ls_step` with N points: (N, 8), column 0 the constant 1."""
+    X = np.empty((n, 8))
+    X[:, 0] = 1.0
+    return X
+
+
+def _inv_spd_small(A: np.ndarray) -> np.ndarray:
+    """Inverse of a symmetric positive definite 2x2 or 3x3 matrix by cofactors.
+
+    Why by hand: np.linalg.inv and solve spend 4-8 us a call on wrapping and type checks
+    for 9 numbers; the callers' matrices are damped or well conditioned."""
+    if A.shape == (2, 2):
+        (a, b), (_, d) = A.tolist()
+        det = a * d - b * b
+        return np.array([[d, -b], [-b, a]]) / det
+    (a, b, c), (_, d, e), (_, _, f) = A.tolist()
+    c00, c01, c02 = d * f - e * e, c * e - b * f, b * e - c * d
+    c11, c12, c22 = a * f - c * c, b * c - a * e, a * d - b * b
+    det = a * c00 + b * c01 + c * c02
+    return np.array([[c00, c01, c02], [c01, c11, c12], [c02, c12, c22]]) / det
+
+
 def _damped_ls_step(s: np.ndarray, s_star: np.ndarray, choice: str, inv_z: float,
                     M: np.ndarray, mu: float, work: np.ndarray | None = None) -> np.ndarray:
     """(L_hat M)^+ e, damped, without forming L_hat or J (no input checks), (3,).
@@ -243,20 +266,24 @@ def _damped_ls_step(s: np.ndarray, s_star: np.ndarray, choice: str, inv_z: float
     from one (6, N) x (N, 8) product, B^T [B ex ey], and a few 12 x 3 ones, instead of
     filling the (2N, 6) L_hat column by column, multiplying it out and inverting: about a
     third of the Python-level calls (the cost at these sizes), 60 -> 20 us a frame here.
-    ``work``: optional (N, 8) float64 scratch buffer, reused across frames.
+    ``work``: optional workspace from :func:`_ls_workspace` (N), reused across frames.
     """
     n = s.shape[0]
-    X = work if work is not None and work.shape == (n, 8) else np.empty((n, 8))
-    pts = s if choice == "current" else s_star
-    X[:, 0] = 1.0
-    X[:, 1:3] = pts
-    np.multiply(pts, pts, out=X[:, 4:6])
-    np.multiply(pts[:, 0], pts[:, 1], out=X[:, 3])
+    X = work if work is not None and work.shape == (n, 8) else _ls_workspace(n)
+    x, y = s[:, 0], s[:, 1]
     if choice == "mean":
-        X[:, 1:3] += s
-        X[:, 4:6] += s * s
-        X[:, 3] += s[:, 0] * s[:, 1]
+        xd, yd = s_star[:, 0], s_star[:, 1]
+        np.add(s, s_star, out=X[:, 1:3])
+        np.multiply(x, y, out=X[:, 3])
+        X[:, 3] += xd * yd
+        np.multiply(s, s, out=X[:, 4:6])
+        X[:, 4:6] += s_star * s_star
         X[:, 1:6] *= 0.5
+    else:
+        pts = s if choice == "current" else s_star
+        X[:, 1:3] = pts
+        np.multiply(pts[:, 0], pts[:, 1], out=X[:, 3])
+        np.multiply(pts, pts, out=X[:, 4:6])
     np.subtract(s, s_star, out=X[:, 6:8])
     P = X[:, :6].T @ X                                   # (6, 8): B^T B | B^T ex | B^T ey
     C = _monomial_map(inv_z) @ M                         # (12, 3): [Cx; Cy]
@@ -264,17 +291,16 @@ def _damped_ls_step(s: np.ndarray, s_star: np.ndarray, choice: str, inv_z: float
     JtJ = C.T @ (P[:, :6] @ C.reshape(2, 6, 3)).reshape(12, 3)
     Jte = C.T @ P[:, 6:8].T.reshape(12)
     mu2 = mu * mu
-    if mu == 0.0 or mu2 < _MIN_RELATIVE_DAMPING_SQ * float(JtJ[0, 0] + JtJ[1, 1] + JtJ[2, 2]):
+    if mu == 0.0 or mu2 < _MIN_RELATIVE_DAMPING_SQ * float(JtJ.trace()):
         # (nearly) undamped: the normal equations would lose digits; the SVD form instead
+        pts = s if choice == "current" else s_star
         L = _interaction_into(pts, inv_z, np.empty((2 * n, 6)))
         if choice == "mean":
             L += _interaction_into(s, inv_z, np.empty((2 * n, 6)))
             L *= 0.5
         return _damped_pinv(L @ M, mu) @ X[:, 6:8].reshape(-1)
-    JtJ[0, 0] += mu2
-    JtJ[1, 1] += mu2
-    JtJ[2, 2] += mu2
-    return np.linalg.solve(JtJ, Jte)
+    JtJ.flat[::4] += mu2
+    return _inv_spd_small(JtJ) @ Jte
 
 
 # --------------------------------------------------------------------------- gain

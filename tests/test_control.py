@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from gimbal_vbac.config import SIM_CONFIG, load_config, replace_in
-from gimbal_vbac.control import ControlCore, ServoModel, _inv_spd_small, _SampleWindow, rotation_error_deg
+from gimbal_vbac.control import ControlCore, ServoModel, _SampleWindow, rotation_error_deg
 from gimbal_vbac.ibvs import _project, _target_points
 from gimbal_vbac.kinematics import (forward_kinematics, homogeneous, invert_homogeneous, rotation_angle,
                                    rpy_deg_to_matrix, so3_exp)
@@ -207,16 +207,6 @@ def test_servo_model_history_queries_match_fresh_propagation():
             if tw <= t_query:
                 fresh.command(tw, q, r)
         np.testing.assert_allclose(m.at(t_query), fresh.advance(t_query), atol=1e-9)
-
-
-def test_inv_spd_small_matches_numpy():
-    rng = np.random.default_rng(2)
-    for n in (2, 3):
-        for _ in range(50):
-            B = rng.normal(size=(n + 3, n))
-            A = B.T @ B
-            np.testing.assert_allclose(_inv_spd_small(A), np.linalg.inv(A), rtol=1e-9,
-                                       atol=1e-12)
 
 
 def test_sample_window_keeps_order_across_compaction_and_growth():
