@@ -34,7 +34,7 @@ import numpy as np
 from .config import Config
 from .ibvs import (AdaptiveGain, _damped_ls_step, _integrate_setpoint, _inv_spd_small,
                    _ls_workspace, feature_jacobian, integrate_setpoint, interaction_for)
-from .kinematics import _ee_jacobian_into, ee_jacobian, homogeneous, rpy_deg_to_matrix, velocity_twist
+from .kinematics import _ee_jacobian_one, ee_jacobian, homogeneous, rpy_deg_to_matrix, velocity_twist
 
 LAWS = ("proportional", "feedforward", "pid")
 
@@ -83,33 +83,39 @@ class ServoModel:
     def clear_period_grid(self) -> None:
         self._grid = None
 
+    # The state is kept as tuples of 3 floats, not arrays: every propagated segment is a few
+    # operations per joint, where numpy's per-call cost (1-3 us) would be most of a frame's
+    # servo model (measured 27 -> ~8 us a frame in the pipeline). Arrays at the interface.
+
     def reset(self, q_rad: np.ndarray, t_s: float) -> None:
-        q = np.array(q_rad, dtype=float)
-        # commands: (t_act, q, rate); the first one is the state we start from
-        # (t_act, q, rate, rate != 0): the flag saves a numpy reduction per propagated segment
-        self._cmds: deque[tuple[float, np.ndarray, np.ndarray, bool]] = deque(
-            [(float(t_s), q.copy(), np.zeros(3), False)])
+        q = tuple(np.asarray(q_rad, dtype=float).reshape(3).tolist())
+        # commands: (t_act, q, rate, rate != 0); the first one is the state we start from
+        self._cmds: deque[tuple[float, tuple, tuple, bool]] = deque(
+            [(float(t_s), q, (0.0, 0.0, 0.0), False)])
         self._t = float(t_s)
-        self._q = q.copy()
-        self._samples: deque[tuple[float, np.ndarray]] = deque([(self._t, q.copy())])
+        self._q = q
+        self._samples: deque[tuple[float, tuple]] = deque([(self._t, q)])
 
     def command(self, t_write_s: float, q_target_rad: np.ndarray, rate_rad_s: np.ndarray | None = None) -> None:
         """A setpoint (and optional extrapolation rate) was written to the link at ``t_write_s``.
 
         Stored with its activation time: with the period grid, when the firmware receives it
         (it extrapolates from then); without, the average time it reaches the servo."""
-        rate = np.zeros(3) if rate_rad_s is None else np.array(rate_rad_s, dtype=float)
+        rate = (0.0, 0.0, 0.0) if rate_rad_s is None else \
+            tuple(np.asarray(rate_rad_s, dtype=float).reshape(3).tolist())
         t_act = t_write_s + (self.transport_s if self._grid is not None else self.delay_s)
         # the link is FIFO: a later setpoint never acts before an earlier one (the times stay
         # sorted even when the clock sync switches the delay model; the searches rely on it)
         t_act = max(t_act, self._cmds[-1][0])
-        self._cmds.append((t_act, np.array(q_target_rad, dtype=float), rate, bool(rate.any())))
+        q = tuple(np.asarray(q_target_rad, dtype=float).reshape(3).tolist())
+        self._cmds.append((t_act, q, rate, any(r != 0.0 for r in rate)))
 
-    def _held_target(self, t_p: float) -> np.ndarray:
+    def _held_target(self, t_p: float) -> tuple:
         """Target the firmware computes at period end t_p: the latest setpoint received by
         then, extrapolated to t_p (capped)."""
         t_act, q_c, rate, _ = self._cmds[self._active_index(t_p + 1e-9)]
-        return q_c + rate * min(max(t_p - t_act, 0.0), self.cap_s)
+        dt = min(max(t_p - t_act, 0.0), self.cap_s)
+        return tuple(qc + r * dt for qc, r in zip(q_c, rate))
 
     def _active_index(self, t: float) -> int:
         """Index of the latest command active at ``t`` (0 if none is yet). Searched from the
@@ -120,12 +126,12 @@ class ServoModel:
             i -= 1
         return i
 
-    def _propagate(self, q: np.ndarray, t: float, t_end: float) -> np.ndarray:
+    def _propagate(self, q: tuple, t: float, t_end: float) -> tuple:
         if self._grid is not None:
             return self._propagate_held(q, t, t_end)
         return self._propagate_continuous(q, t, t_end)
 
-    def _propagate_held(self, q: np.ndarray, t: float, t_end: float) -> np.ndarray:
+    def _propagate_held(self, q: tuple, t: float, t_end: float) -> tuple:
         t0, period = self._grid
         tau = self.lag_s
         k = math.floor((t - t0) / period + 1e-9)          # period end at or before t
@@ -134,12 +140,16 @@ class ServoModel:
             seg_end = min(t_end, t_p + period)
             held = self._held_target(t_p)
             h = seg_end - t
-            q = held + (q - held) * math.exp(-h / tau) if tau > 0 else held.copy()
+            if tau > 0:
+                a = math.exp(-h / tau)
+                q = tuple(hd + (qq - hd) * a for hd, qq in zip(held, q))
+            else:
+                q = held
             t = seg_end
             k += 1
         return q
 
-    def _propagate_continuous(self, q: np.ndarray, t: float, t_end: float) -> np.ndarray:
+    def _propagate_continuous(self, q: tuple, t: float, t_end: float) -> tuple:
         cmds = self._cmds
         i = self._active_index(t)
         tau = self.lag_s
@@ -150,13 +160,19 @@ class ServoModel:
             ramping = moving and t < ramp_end
             seg_end = min(t_end, t_next_cmd, ramp_end) if ramping else min(t_end, t_next_cmd)
             h = seg_end - t
-            r0 = q_c + rate * min(t - t_act, self.cap_s)      # target at the segment start
-            b = rate if ramping else 0.0                       # its slope in the segment
+            m = min(t - t_act, self.cap_s)
+            r0 = [qc + r * m for qc, r in zip(q_c, rate)]      # target at the segment start
             if tau > 0:
-                # exact response of a first-order lag to r(t) = r0 + b (t - t_seg)
-                q = r0 + b * (h - tau) + (q - r0 + b * tau) * math.exp(-h / tau)
+                # exact response of a first-order lag to r(t) = r0 + b (t - t_seg), b the
+                # target's slope in the segment (the rate while ramping, else 0)
+                a = math.exp(-h / tau)
+                if ramping:
+                    q = tuple(r + b * (h - tau) + (qq - r + b * tau) * a
+                              for r, b, qq in zip(r0, rate, q))
+                else:
+                    q = tuple(r + (qq - r) * a for r, qq in zip(r0, q))
             else:
-                q = r0 + b * h
+                q = tuple(r + b * h for r, b in zip(r0, rate)) if ramping else tuple(r0)
             t = seg_end
             if t >= t_next_cmd:
                 i += 1
@@ -167,22 +183,22 @@ class ServoModel:
         if t_s > self._t:
             self._q = self._propagate(self._q, self._t, t_s)
             self._t = float(t_s)
-        self._samples.append((self._t, self._q.copy()))
+        self._samples.append((self._t, self._q))
         horizon = self._t - self._history_s
         while len(self._samples) > 2 and self._samples[1][0] <= horizon:
             self._samples.popleft()
         while len(self._cmds) > 1 and self._cmds[1][0] <= horizon:
             self._cmds.popleft()
-        return self._q.copy()
+        return np.array(self._q)
 
     def at(self, t_s: float) -> np.ndarray:
         """Estimated joint angles at time ``t_s`` (past: from the recorded history)."""
         if t_s >= self._t:
-            return self._propagate(self._q.copy(), self._t, t_s)
+            return np.array(self._propagate(self._q, self._t, t_s))
         for t_k, q_k in reversed(self._samples):
             if t_k <= t_s:
-                return self._propagate(q_k.copy(), t_k, t_s)
-        return self._samples[0][1].copy()
+                return np.array(self._propagate(q_k, t_k, t_s))
+        return np.array(self._samples[0][1])
 
     def predict(self, t_from_s: float, horizon_s: float) -> np.ndarray:
         """Joint angles at t_from + horizon with the setpoints sent so far (state unchanged)."""
@@ -268,7 +284,6 @@ class ControlCore:
         self.pid = c.pid
         self.servo = ServoModel(self.home_rad, 0.0, delay_s=ff.actuation_delay_s,
                                 lag_s=ff.servo_lag_s)
-        self._eJe = np.zeros((6, 3))
         self._ls_work = _ls_workspace(0)             # scratch of _damped_ls_step
         self.reset(self.home_rad, 0.0)
 
@@ -326,7 +341,7 @@ class ControlCore:
 
         q_exp = self.servo.at(t_exp)                      # joints when the image was exposed
         # J^+ e for J = L_hat cVe eJe(q_exp), without forming J (ibvs._damped_ls_step)
-        M = self.cVe @ _ee_jacobian_into(q_exp, self.L_m, self._eJe)
+        M = self.cVe @ _ee_jacobian_one(*q_exp.tolist(), self.L_m)
         if self._ls_work.shape[0] != s.shape[0]:
             self._ls_work = _ls_workspace(s.shape[0])
         dq_ls = _damped_ls_step(s, s_star, self.interaction, 1.0 / self.depth_m, M,

@@ -426,6 +426,20 @@ def _ee_jacobian_into(q: np.ndarray, L: float, out: np.ndarray) -> np.ndarray:
     return out
 
 
+def _ee_jacobian_one(q1: float, q2: float, q3: float, L: float) -> np.ndarray:
+    """_ee_jacobian_into for one configuration given as floats (the control loop's case):
+    math.sin/cos and one array build instead of ~20 numpy calls. Same entries (a test
+    checks them against ee_jacobian)."""
+    c2, s2 = math.cos(q2), math.sin(q2)
+    c3, s3 = math.cos(q3), math.sin(q3)
+    return np.array([[s2 * s3 * L, c3 * L, 0.0],
+                     [c3 * s2 * L, -s3 * L, 0.0],
+                     [0.0, 0.0, 0.0],
+                     [-c3 * s2, s3, 0.0],
+                     [s2 * s3, c3, 0.0],
+                     [c2, 0.0, 1.0]])
+
+
 def rotation_singularity_measure(q) -> np.ndarray | float:
     """det of the rotational block of eJe: -sin(q2). Zero at gimbal lock (axes 1 and 3
     aligned, q2 = 0 or pi); magnitude 1 at the home pose. q: (..., 3) rad."""

@@ -221,7 +221,7 @@ def similarity_2x2(p: np.ndarray, q: np.ndarray, threshold_px: float = 2.0) -> n
     M, _ = cv2.estimateAffinePartial2D(np.asarray(p, np.float32), np.asarray(q, np.float32),
                                        method=cv2.RANSAC, ransacReprojThreshold=threshold_px,
                                        refineIters=0)
-    if M is None or not np.all(np.isfinite(M)):
+    if M is None or not np.isfinite(M).all():
         return np.eye(2)
     return M[:, :2]
 
@@ -743,13 +743,13 @@ class FeatureTracker:
         nv = int(voters.sum())
         if nv == n or nv < max(4, self.cfg.min_features):
             H, mask = cv2.findHomography(ref_xy, cur_xy.astype(np.float64), params)
-            if H is None or mask is None or not np.all(np.isfinite(H)):
+            if H is None or mask is None or not np.isfinite(H).all():
                 return None, np.zeros(n, bool)
             if nv == n or H is None:
                 return H, mask.ravel().astype(bool)
         else:
             H, mask = cv2.findHomography(ref_xy[voters], cur_xy[voters].astype(np.float64), params)
-            if H is None or not np.all(np.isfinite(H)):
+            if H is None or not np.isfinite(H).all():
                 return None, np.zeros(n, bool)
         err = homography_transform(H, ref_xy) - cur_xy
         return H, np.hypot(err[:, 0], err[:, 1]) * self._f_proc <= threshold_px

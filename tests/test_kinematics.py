@@ -7,6 +7,7 @@ import pytest
 
 from gimbal_vbac.kinematics import (
     DH_ALPHA_RAD,
+    _ee_jacobian_one,
     Q_HOME_RAD,
     base_to_ee_rotation,
     dh_transform,
@@ -242,6 +243,14 @@ def test_ee_jacobian_out_buffer_and_batch_agree():
     np.testing.assert_array_equal(out, ee_jacobian(q[None], 0.05)[0])
     with pytest.raises(ValueError, match=r"out must be a float64 ndarray of shape \(6, 3\)"):
         ee_jacobian(q, 0.05, out=np.zeros((3, 6)))
+
+
+def test_ee_jacobian_of_one_configuration_equals_the_batch_form():
+    rng = np.random.default_rng(11)
+    for q in _random_q(rng, 200):
+        for L in (0.0, 0.03):
+            np.testing.assert_allclose(_ee_jacobian_one(*q.tolist(), L), ee_jacobian(q, L),
+                                       rtol=0, atol=1e-15)
 
 
 def test_singularity_measure_is_det_of_rotational_block():

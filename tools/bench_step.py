@@ -22,8 +22,12 @@ Per frame, both pipelines run the same six stages (interleaved, alternating whic
   camera model's ``undistort_points``; shown separately and NOT added again: it is part of
   track); baseline: the full-frame cv2.undistort (part of its track), plus the pixel ->
   normalized conversion of its points.
-* control: ``ControlCore.step`` + ``commanded`` (ours: law 'feedforward', baseline:
-  'proportional', the thesis law).
+* control: ours ``ControlCore.step`` + ``commanded`` (law 'feedforward'); baseline: the
+  thesis's law computed the way its ViSP task did every frame (``ThesisControl``: explicit
+  L_hat, J = L_hat cVe eJe, SVD pseudo-inverse, q_dot = -lambda J^+ e, integrated). Also
+  timed on the baseline's points, not added to its total: our ``ControlCore`` with the
+  proportional law (same law, our implementation); the speedup against a baseline using it
+  is printed too.
 * encode: joint angles/rates -> ticks -> ``protocol.SetTargets`` -> ``protocol.encode_frame``.
 * write: ``os.write`` of the frame to a pty (raw mode; drained outside the timing).
 
@@ -46,6 +50,7 @@ import sys
 import threading
 import time
 import tty
+from types import SimpleNamespace
 from pathlib import Path
 
 import cv2
@@ -61,6 +66,10 @@ from gimbal_vbac.camera_model import load_calibration  # noqa: E402
 from gimbal_vbac.config import SIM_CONFIG, load_config, replace_in  # noqa: E402
 from gimbal_vbac.control import ControlCore  # noqa: E402
 from gimbal_vbac.frames import Frame  # noqa: E402
+from gimbal_vbac.ibvs import (AdaptiveGain, feature_jacobian, integrate_setpoint,  # noqa: E402
+                              interaction_for)
+from gimbal_vbac.kinematics import (ee_jacobian, homogeneous, rpy_deg_to_matrix,  # noqa: E402
+                                    velocity_twist)
 from gimbal_vbac.link import joint_rate_to_ticks_s, joint_to_offsets_ticks  # noqa: E402
 from gimbal_vbac.sources import _NewestFrame  # noqa: E402
 from gimbal_vbac.vision import FeatureTracker  # noqa: E402
@@ -174,6 +183,37 @@ class BaselineStep(ThesisBaseline):
         return s, s_star, und_ms
 
 
+class ThesisControl:
+    """The thesis's control step as its ViSP task computed it every frame (thesis section 4,
+    ViSP's vpServo::computeControlLaw): the interaction matrix L_hat (2N, 6), the feature
+    Jacobian J = L_hat cVe eJe(q) at the current setpoint q, its SVD pseudo-inverse
+    (np.linalg.pinv, as vpMatrix::pseudoInverse), q_dot = -lambda J^+ e, integrated into the
+    setpoint. Built from the public, validating ibvs functions; no servo model, no
+    feed-forward (the thesis had neither)."""
+
+    def __init__(self, cfg):
+        c, k = cfg.control, cfg.kinematics
+        self.gain = AdaptiveGain(c.gain.lambda0, c.gain.lambda_inf, c.gain.slope)
+        self.choice, self.depth_m, self.L_m = c.interaction, c.depth_m, k.wrist_offset_m
+        mount = k.camera_mount
+        self.cVe = velocity_twist(homogeneous(rpy_deg_to_matrix(*mount.rpy_deg),
+                                              np.asarray(mount.translation_m, float)))
+        self.q = np.radians(k.home_deg)
+        self.lower, self.upper = np.radians(k.joint_lower_deg), np.radians(k.joint_upper_deg)
+        self.vmax = np.radians([sv.max_speed_deg_s for sv in cfg.servos])
+
+    def step(self, s, s_star, t_capture_s, t_now_s, dt_s):
+        e = (s - s_star).reshape(-1)
+        J = feature_jacobian(interaction_for(self.choice, s, s_star, self.depth_m), self.cVe,
+                             ee_jacobian(self.q, self.L_m))
+        q_dot = -self.gain.for_error(e) * (np.linalg.pinv(J) @ e)
+        self.q, _ = integrate_setpoint(self.q, q_dot, dt_s, self.lower, self.upper, self.vmax)
+        return SimpleNamespace(q_cmd_rad=self.q, q_rate_rad_s=np.zeros(3))
+
+    def commanded(self, t_write_s: float) -> None:
+        pass
+
+
 def stats(ms) -> tuple[float, float]:
     a = np.asarray(ms, float)
     return float(np.median(a)), float(np.percentile(a, 95))
@@ -194,12 +234,15 @@ async def bench(args, cfg, calib, frames) -> dict:
     ours.lock()
 
     base = BaselineStep(calib.scaled_to(cfg.camera.width, cfg.camera.height), args.points)
+    bcontrol = ThesisControl(cfg)
     bcore = ControlCore(replace_in(cfg, "control.law", "proportional"))
     bcore.reset(bcore.q_cmd, 0.0)
     base.step_points(frames[0])
 
     t = {"ours": {k: [] for k in STAGES + ("total",)},
-         "baseline": {k: [] for k in STAGES + ("total",)}}
+         "baseline": {k: [] for k in STAGES + ("total",)},
+         # the baseline's step with our ControlCore (proportional) in place of ThesisControl
+         "baseline_ourcore": {"control": [], "total": []}}
     n_pts = []
 
     async def grab(i: int, ours: bool) -> tuple[Frame, float]:
@@ -210,7 +253,7 @@ async def bench(args, cfg, calib, frames) -> dict:
             f = await loop.run_in_executor(ex, cap.slot.get, 0.25)
         return f, (time.perf_counter() - f.t_capture_s) * 1e3
 
-    def tail(tt: dict, c: ControlCore, s, s_star, t_cap: float, ms: dict) -> None:
+    def tail(tt: dict, c, s, s_star, t_cap: float, ms: dict) -> None:
         w0 = time.perf_counter()
         out = c.step(s, s_star, t_cap, t_cap + 1e-3, 1.0 / fps)
         c.commanded(t_cap + 1e-3)
@@ -245,7 +288,13 @@ async def bench(args, cfg, calib, frames) -> dict:
                 s, s_star, und_ms = base.step_points(frame.image)
                 ms = {"grab": grab_ms, "track": (time.perf_counter() - w) * 1e3,
                       "undistort": und_ms}
-                tail(t["baseline"], bcore, s, s_star, t_cap, ms)
+                tail(t["baseline"], bcontrol, s, s_star, t_cap, ms)
+                w = time.perf_counter()
+                bcore.step(s, s_star, t_cap, t_cap + 1e-3, 1.0 / fps)
+                bcore.commanded(t_cap + 1e-3)
+                c_ms = (time.perf_counter() - w) * 1e3
+                t["baseline_ourcore"]["control"].append(c_ms)
+                t["baseline_ourcore"]["total"].append(ms["total"] - ms["control"] + c_ms)
     cap.stop()
     ex.shutdown()
     writer.close()
@@ -314,12 +363,20 @@ def main(argv: list[str] | None = None) -> int:
     bm, _ = stats(t["baseline"]["total"])
     print("(undistort) is inside track: ours = cv2.undistortPoints on the tracked points, "
           "baseline = full-frame cv2.undistort; total = grab + track + control + encode + write")
+    cm, cp = stats(t["baseline_ourcore"]["control"])
+    am, _ = stats(t["baseline_ourcore"]["total"])
+    print(f"baseline control with our ControlCore (proportional) instead: median {cm:.3f} ms, "
+          f"p95 {cp:.3f} ms; that baseline's whole step {am:.3f} ms")
     print(f"whole step: ours {om:.3f} ms (target <= 1.2), baseline {bm:.3f} ms, "
-          f"speedup baseline/ours {bm / om:.2f}x (target >= 2)")
+          f"speedup baseline/ours {bm / om:.2f}x (target >= 2); against the baseline with our "
+          f"ControlCore {am / om:.2f}x")
     if args.profile:
         profile(args, cfg, calib, frames, args.profile)
     print(json.dumps({"ours_step_ms": round(om, 4), "baseline_step_ms": round(bm, 4),
-                      "speedup": round(bm / om, 3), "points": round(r["points"], 1),
+                      "speedup": round(bm / om, 3),
+                      "baseline_ourcore_step_ms": round(am, 4),
+                      "speedup_vs_baseline_ourcore": round(am / om, 3),
+                      "points": round(r["points"], 1),
                       "frames": len(t["ours"]["total"]), "stages": out}))
     return 0
 
