@@ -231,21 +231,20 @@ def open_sim_port(firmware=None, name: str = "sim://") -> Port:
 def joint_to_offsets_ticks(q_rad: np.ndarray, servos: tuple[ServoConfig, ...]) -> tuple[int, int, int]:
     """SET_TARGETS offsets for joint angles (rad, (3,)): ticks from the centre pulse, before
     the direction (applied by the firmware); saturated to i16."""
-    q = np.asarray(q_rad, dtype=float).reshape(-1)
-    if q.shape != (len(servos),) or not np.all(np.isfinite(q)):
+    # (on Python floats: three values, where each numpy call would cost more than the maths)
+    q = np.asarray(q_rad, dtype=float).reshape(-1).tolist()
+    if len(q) != len(servos) or not all(map(math.isfinite, q)):
         raise ValueError(f"joint targets: expected {len(servos)} finite angles in rad, got {q_rad!r}")
-    out = []
-    for qi, s in zip(q, servos):
-        ticks = round(P.TICKS_PER_US * (math.degrees(qi) - s.zero_offset_deg) * s.us_per_deg)
-        out.append(max(-0x8000, min(0x7FFF, ticks)))
-    return tuple(out)
+    return tuple(max(-0x8000, min(0x7FFF, round(P.TICKS_PER_US * (math.degrees(qi) - s.zero_offset_deg)
+                                                  * s.us_per_deg)))
+                 for qi, s in zip(q, servos))
 
 
 def joint_rate_to_ticks_s(rate_rad_s: np.ndarray, servos: tuple[ServoConfig, ...]) -> tuple[int, int, int]:
     """SET_TARGETS extrapolation rates for joint rates (rad/s, (3,)): ticks/s, before the
     direction; saturated to i16."""
-    r = np.asarray(rate_rad_s, dtype=float).reshape(-1)
-    if r.shape != (len(servos),) or not np.all(np.isfinite(r)):
+    r = np.asarray(rate_rad_s, dtype=float).reshape(-1).tolist()
+    if len(r) != len(servos) or not all(map(math.isfinite, r)):
         raise ValueError(f"joint rates: expected {len(servos)} finite rates in rad/s, got "
                          f"{rate_rad_s!r}")
     return tuple(max(-0x8000, min(0x7FFF, round(P.TICKS_PER_US * math.degrees(ri) * s.us_per_deg)))
