@@ -31,7 +31,7 @@ detector:
 
 tracker:
   window_px: 9                     # processing px (18 capture px); see docs/vision.md
-  pyramid_levels: 2
+  pyramid_levels: 3
   fb_threshold_px: 1.0
   ransac_threshold_px: 2.0
   min_features: 6

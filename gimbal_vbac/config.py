@@ -129,10 +129,11 @@ class ProcessingConfig:
 
     width: int = opt(320, "Processing width.", unit="px", ge=16, le=8192)
     height: int = opt(240, "Processing height.", unit="px", ge=16, le=8192)
-    downsample: str = opt("area", "Capture -> processing resampler: 'area' (cv2.resize INTER_AREA, "
-                                  "a 2x2 mean for an exact half; 0.04 ms faster at 640x480) or "
-                                  "'pyrdown' (cv2.pyrDown, 5x5 Gaussian; exact halves only).",
-                          choices=("area", "pyrdown"))
+    downsample: str = opt("auto", "Capture -> processing resampler: 'auto' (cv2.pyrDown, a 5x5 "
+                                  "Gaussian, for an exact half, else cv2.resize INTER_AREA) or "
+                                  "'area' (INTER_AREA always: a 2x2 mean for a half, 0.04 ms "
+                                  "faster at 640x480, less accurate, docs/vision.md).",
+                          choices=("auto", "area"))
 
 
 @dataclass(frozen=True)
@@ -168,8 +169,15 @@ class TrackerConfig:
     window_px: int = opt(9, "LK window side in processing pixels (9 at 320x240 covers 18 capture "
                             "pixels; the patch refinement, not LK, sets the final accuracy).",
                          unit="px", ge=5, le=101)
-    pyramid_levels: int = opt(2, "LK pyramid levels above the base image (2 with a 9 px window "
-                                 "track ~28 px, 5-6 deg, per frame at 320x240).", ge=0, le=8)
+    pyramid_levels: int = opt(3, "LK pyramid levels above the base image of the full search (3 "
+                                 "with a 9 px window: ~60 px, ~12 deg, per frame at 320x240).",
+                              ge=0, le=8)
+    predict: bool = opt(True, "Start LK where the last frame's image motion carries each feature, "
+                              "on predicted_levels levels; tracks lost there are searched again "
+                              "on pyramid_levels.")
+    predicted_levels: int = opt(0, "LK pyramid levels of the predicted pass (0: the base image, "
+                                   "+-4 px around the prediction with a 9 px window).",
+                                ge=0, le=8)
     max_iterations: int = opt(10, "LK iterations per level.", ge=1, le=1000)
     epsilon: float = opt(0.1, "LK convergence threshold (the refinement sets the final accuracy; "
                               "with refine_patch_px 0 use ~0.03).", unit="px", gt=0, le=10)
@@ -786,13 +794,6 @@ def _cross_checks(cfg: Config) -> list[tuple[str, str]]:
             out.append((f"servos[{i}].center_pulse_us",
                         f"expected min_pulse_us < center_pulse_us < max_pulse_us, got "
                         f"{s.min_pulse_us:g} / {s.center_pulse_us:g} / {s.max_pulse_us:g}"))
-    p = cfg.processing
-    if p.downsample == "pyrdown" and (2 * p.width, 2 * p.height) != (cfg.camera.width,
-                                                                       cfg.camera.height):
-        out.append(("processing.downsample",
-                    f"expected 'area' unless processing is exactly half the capture size "
-                    f"({cfg.camera.width}x{cfg.camera.height} -> {p.width}x{p.height}); got "
-                    f"'pyrdown'"))
     g = cfg.control.gain
     if g.lambda_inf > g.lambda0:
         out.append(("control.gain.lambda_inf",

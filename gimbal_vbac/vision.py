@@ -1,8 +1,9 @@
 """Vision front end: corner detection, LK tracking, homography lock and re-initialisation.
 
 Per frame (:meth:`FeatureTracker.update`), on the capture image downsampled to the
-processing size (``processing.downsample``: ``cv2.resize`` INTER_AREA by default, or
-``cv2.pyrDown`` for an exact half; K is scaled to match, see :meth:`CameraModel.scaled_to`):
+processing size (``cv2.pyrDown`` for an exact half, else ``cv2.resize`` INTER_AREA, or
+INTER_AREA always with ``processing.downsample: area``; K is scaled to match, see
+:meth:`CameraModel.scaled_to`):
 
 1. **flow**: pyramidal Lucas-Kanade from the previous frame (window, levels and termination
    from ``tracker.*``), then the backward pass for the forward-backward check. The backward
@@ -65,7 +66,7 @@ from .frames import Frame
 
 __all__ = ["CornerDetector", "FeatureTracker", "TrackResult", "StageTimes", "VisionError",
            "LockError", "Downsampler", "homography_transform", "fit_rotation_zoom",
-           "similarity_2x2"]
+           "similarity_2x2", "similarity_2x3"]
 
 log = logging.getLogger(__name__)
 
@@ -210,20 +211,28 @@ def fit_rotation_zoom(ref_xy: np.ndarray, cur_xy: np.ndarray, H0: np.ndarray,
     return M, float(np.sqrt((res ** 2).sum(1).mean()))
 
 
-def similarity_2x2(p: np.ndarray, q: np.ndarray, threshold_px: float = 2.0) -> np.ndarray:
-    """Linear part s R(theta) (2x2) of the similarity taking p (n, 2) to q (n, 2), pixels.
+def similarity_2x3(p: np.ndarray, q: np.ndarray, threshold_px: float = 2.0) -> np.ndarray | None:
+    """The similarity [s R(theta) | t] (2x3) taking p (n, 2) to q (n, 2), pixels; None when
+    it cannot be estimated (fewer than 3 points, degenerate).
 
     cv2.estimateAffinePartial2D with RANSAC (no refinement: about 6 us for 100 points), so
-    a minority of outliers does not turn it. Identity when it cannot be estimated.
+    a minority of outliers does not turn it.
     """
     if len(p) < 3:
-        return np.eye(2)
+        return None
     M, _ = cv2.estimateAffinePartial2D(np.asarray(p, np.float32), np.asarray(q, np.float32),
                                        method=cv2.RANSAC, ransacReprojThreshold=threshold_px,
                                        refineIters=0)
     if M is None or not np.isfinite(M).all():
-        return np.eye(2)
-    return M[:, :2]
+        return None
+    return M
+
+
+def similarity_2x2(p: np.ndarray, q: np.ndarray, threshold_px: float = 2.0) -> np.ndarray:
+    """Linear part s R(theta) (2x2) of :func:`similarity_2x3`; identity when it cannot be
+    estimated."""
+    M = similarity_2x3(p, q, threshold_px)
+    return np.eye(2) if M is None else M[:, :2]
 
 
 # -------------------------------------------------------------------------------------------
@@ -234,31 +243,25 @@ def similarity_2x2(p: np.ndarray, q: np.ndarray, threshold_px: float = 2.0) -> n
 class Downsampler:
     """Capture -> processing size into two alternating preallocated buffers.
 
-    ``method`` (``processing.downsample``): "area" is cv2.resize INTER_AREA (pixel centres map
-    as (i + 0.5) / s - 0.5; for an exact half a 2x2 mean), "pyrdown" cv2.pyrDown, exact
-    halves only (pixel i of the result sits at 2i of the input, so K scales by the plain
-    ratio). ``pixel_offset`` is that convention for CameraModel.scaled_to. The same size
-    is passed through ("none").
-
-    The 2x2 mean is the default: half the cost of pyrDown's 5x5 Gaussian (0.04 vs 0.08 ms
-    at 640x480 here); the roll test's tracking error is within +-15 % either way (better
-    with sensor noise sigma = 1, worse without noise or with sigma = 2, docs/vision.md).
+    ``method`` (``processing.downsample``): "auto" uses cv2.pyrDown for an exact half (pixel
+    i of the result sits at 2i of the input, so K scales by the plain ratio) and cv2.resize
+    INTER_AREA for any other size (pixel centres map as (i + 0.5) / s - 0.5); "area" always
+    INTER_AREA (for a half, a 2x2 mean: half pyrDown's cost, 0.04 vs 0.08 ms at 640x480,
+    but less accurate tracking, docs/vision.md). ``pixel_offset`` is that convention for
+    CameraModel.scaled_to. The same size is passed through ("none").
     """
 
     def __init__(self, capture_size: tuple[int, int], processing_size: tuple[int, int],
-                 method: str = "area"):
+                 method: str = "auto"):
         self.capture_size = (int(capture_size[0]), int(capture_size[1]))
         self.processing_size = (int(processing_size[0]), int(processing_size[1]))
         cw, ch = self.capture_size
         pw, ph = self.processing_size
-        if method not in ("area", "pyrdown"):
-            raise ValueError(f"processing.downsample: expected 'area' or 'pyrdown', got {method!r}")
+        if method not in ("auto", "area"):
+            raise ValueError(f"processing.downsample: expected 'auto' or 'area', got {method!r}")
         if (pw, ph) == (cw, ch):
             self.method = "none"
-        elif method == "pyrdown":
-            if (2 * pw, 2 * ph) != (cw, ch):
-                raise ValueError(f"processing.downsample: 'pyrdown' needs exactly half the "
-                                 f"capture size {cw}x{ch}, got {pw}x{ph}")
+        elif method == "auto" and (2 * pw, 2 * ph) == (cw, ch):
             self.method = "pyrdown"
         else:
             self.method = "resize"
@@ -477,6 +480,10 @@ class FeatureTracker:
         self._lk_fw = dict(winSize=(w, w), maxLevel=tracker.pyramid_levels,
                            criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS,
                                      tracker.max_iterations, tracker.epsilon))
+        self._lk_predicted = dict(winSize=(w, w), maxLevel=tracker.predicted_levels,
+                                  criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS,
+                                            tracker.max_iterations, tracker.epsilon),
+                                  flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
         self._lk_bw = dict(winSize=(w, w), maxLevel=0,
                            criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS,
                                      tracker.max_iterations, tracker.epsilon),
@@ -512,6 +519,10 @@ class FeatureTracker:
         self._last: TrackResult | None = None
         self._last_index = -1
         self._frame_no = 0
+        # frame-to-frame image motion of the last frame (similarity 2x3, processing px): the
+        # prediction of the next LK pass; None when unknown (first frame, after a failure)
+        self._motion: np.ndarray | None = None
+        self.retracks = 0         # frames in which tracks lost by the predicted pass were re-searched
 
     def _usac_params(self, threshold_px: float) -> Any:
         p = cv2.UsacParams()
@@ -638,6 +649,7 @@ class FeatureTracker:
         """Floating reference := this frame; detect a fresh feature set."""
         self._feat = _Features.empty(self._patch ** 2)
         self._H_ref2cur = np.eye(3)
+        self._motion = None
         pts = self.detector.detect(proc, self.det_cfg.max_corners)
         if len(pts):
             self._add(proc, pts, np.eye(3), reference=True)
@@ -759,11 +771,7 @@ class FeatureTracker:
         f = self._feat
         t0 = time.perf_counter()
         p0 = f.pts
-        p1, st, _ = cv2.calcOpticalFlowPyrLK(self._prev, proc, p0, None, **self._lk_fw)
-        pb, st_b, _ = cv2.calcOpticalFlowPyrLK(proc, self._prev, p1, p0.copy(), **self._lk_bw)
-        q = p1.reshape(-1, 2)
-        fb = np.abs(pb - p0).reshape(-1, 2).max(1)
-        good = (st.ravel() == 1) & (st_b.ravel() == 1) & (fb < cfg.fb_threshold_px)
+        q, good = self._flow(proc, p0)
         t1 = time.perf_counter()
         times.flow_ms = (t1 - t0) * 1e3
         # (keep() returns the same object when nothing is dropped: no copies in the usual case)
@@ -773,7 +781,7 @@ class FeatureTracker:
             # refine every LK track against its birth patch, through the local warps of the
             # previous frame's homography turned by this frame's image rotation and scale (only
             # the patch shape depends on them; the translation comes from LK)
-            A = similarity_2x2(p0.reshape(-1, 2)[good], q, cfg.ransac_threshold_px)
+            A = np.eye(2) if self._motion is None else self._motion[:, :2]
             c, ncc = self._refine(proc, f, q, self._H_ref2cur, A)
             ok = (ncc >= cfg.min_ncc) & self._inside(c)
             f = f.keep(ok)
@@ -794,6 +802,7 @@ class FeatureTracker:
             f.pts = c.reshape(-1, 1, 2).astype(np.float32)
             f.xy = xy.astype(np.float64)
             self._feat = f
+            self._motion = None               # no model this frame: search afresh next frame
             return None, 0, 0
         f = f.keep(inl)
         f.pts = c[inl].reshape(-1, 1, 2).astype(np.float32)
@@ -809,6 +818,45 @@ class FeatureTracker:
             n_new = self._replenish(proc)
             times.replenish_ms = (time.perf_counter() - t5) * 1e3
         return self._H_ref2cur, n_inl, n_new
+
+    def _flow(self, proc: np.ndarray, p0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """LK from the previous frame with the forward-backward check: the tracked positions
+        (n, 2) float32 of p0 (n, 1, 2) and which of them passed (n,) bool. Updates the
+        frame-to-frame motion estimate ``_motion`` from the passed tracks.
+
+        With ``tracker.predict`` and a motion estimate, LK starts where the last frame's
+        motion carries each feature (constant velocity) and searches only
+        ``tracker.predicted_levels`` levels: the usual residual motion of a stabilised view
+        is a pixel or two, and each pyramid level skipped saves its resampling and
+        per-point iterations (0 instead of 3 levels: ~0.09 ms of ~0.3 here). Tracks that
+        fail there (a jerk, an occlusion edge) are searched again from their old positions
+        on the full ``tracker.pyramid_levels``, so the trackable motion is that of the full
+        pyramid either way.
+        """
+        motion = self._motion if self.cfg.predict else None
+        if motion is None:
+            q, good = self._lk_pass(proc, p0, None, self._lk_fw)
+        else:
+            init = (p0.reshape(-1, 2) @ motion[:, :2].T + motion[:, 2]).astype(np.float32)
+            q, good = self._lk_pass(proc, p0, init.reshape(-1, 1, 2), self._lk_predicted)
+            if not good.all():
+                lost = np.flatnonzero(~good)
+                q[lost], good[lost] = self._lk_pass(proc, p0[lost], None, self._lk_fw)
+                self.retracks += 1
+        self._motion = similarity_2x3(p0.reshape(-1, 2)[good], q[good],
+                                      self.cfg.ransac_threshold_px)
+        return q, good
+
+    def _lk_pass(self, proc: np.ndarray, p0: np.ndarray, init: np.ndarray | None,
+                 params: dict) -> tuple[np.ndarray, np.ndarray]:
+        """One LK forward pass (``params``, from ``init`` when given) and its backward check on
+        the base level, started at the original positions: a correct forward track leaves
+        nothing to search for, a wrong one does not converge back."""
+        p1, st, _ = cv2.calcOpticalFlowPyrLK(self._prev, proc, p0, init, **params)
+        pb, st_b, _ = cv2.calcOpticalFlowPyrLK(proc, self._prev, p1, p0.copy(), **self._lk_bw)
+        fb = np.abs(pb - p0).reshape(-1, 2).max(1)
+        good = (st.ravel() == 1) & (st_b.ravel() == 1) & (fb < self.cfg.fb_threshold_px)
+        return p1.reshape(-1, 2), good
 
     def _refine(self, proc: np.ndarray, f: _Features, q: np.ndarray, H: np.ndarray,
                 A: np.ndarray):

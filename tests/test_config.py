@@ -122,9 +122,6 @@ def test_non_finite_arrays_rejected(tmp_path):
     ({"telemetry": {"socket_mode": "rw"}}, "telemetry.socket_mode"),
     ({"sim": {"profile": "wobble"}}, "sim.profile"),
     ({"camera": {"source": "replay"}}, "camera.replay_path"),
-    ({"processing": {"width": 480, "height": 320, "downsample": "pyrdown"}},
-     "processing.downsample: expected 'area' unless processing is exactly half the capture "
-     "size (640x480 -> 480x320); got 'pyrdown'"),
 ])
 def test_cross_field_checks(tmp_path, data, fragment):
     errs = errors_of(tmp_path, data)

@@ -147,7 +147,7 @@ def test_view_round_trip_atomic(tmp_path, home_view):
     assert np.array_equal(back.image, view.image) and back.image.shape == (240, 320)
     assert np.array_equal(back.orb_desc, view.orb_desc) and back.orb_px.shape[0] > 500
     assert back.corners_px.shape == (200, 2)
-    assert np.allclose(back.K, CAM.scaled_to(320, 240, pixel_offset=0.5).K)   # INTER_AREA
+    assert np.allclose(back.K, CAM.scaled_to(320, 240).K)
     assert store.names() == ["home"]
     # replacing keeps one file
     store.save(view)

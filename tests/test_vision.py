@@ -195,8 +195,13 @@ def test_moving_object_features_rejected(view):
 
 # ------------------------------------------------------------------------------- re-init
 
-def test_occlusion_replenish_and_no_drift(view):
-    """Half the image covered for 10 frames: new features get correct desired positions."""
+@pytest.mark.parametrize("predict", [True, False])
+def test_occlusion_replenish_and_no_drift(view, predict):
+    """Half the image covered for 10 frames: new features get correct desired positions.
+
+    Uncovering: the full-pyramid search (predict off) loses the features near the vanishing
+    occluder's edge, whose coarse levels it dominates, and replenishes; the predicted pass
+    searches the base level around each feature only and keeps nearly all of them."""
     n = 45
     poses = [(rot(4 * math.sin(i / 9), 3 * math.sin(i / 13), 6 * math.sin(i / 11)), 1.0)
              for i in range(n)]
@@ -207,7 +212,7 @@ def test_occlusion_replenish_and_no_drift(view):
             img[:, :320] = 30                                # a hand over the left half
         frames.append(img)
     # (replenish below 85 of the 100: uncovering drops the 10-40 features on the occluder's edge)
-    trk = tracker(tracker__redetect_below=85)
+    trk = tracker(tracker__redetect_below=85, tracker__predict=predict)
     gt = GroundTruth(view, poses)
     results = run(trk, frames, gt)
     ref_ids = results[0][0].ids.copy()
@@ -215,7 +220,11 @@ def test_occlusion_replenish_and_no_drift(view):
     during = [r for r, _ in results[10:20]]
     assert min(r.n_inliers for r in during) < 70             # features were lost ...
     assert sum(r.n_new for r in during) > 0                  # ... and replenished meanwhile
-    assert sum(r.n_new for r, _ in results[20:]) > 0         # and again once uncovered
+    lost_at_uncover = results[19][0].n - results[20][0].n_inliers
+    if predict:
+        assert lost_at_uncover <= 5, lost_at_uncover
+    else:
+        assert lost_at_uncover >= 10 and sum(r.n_new for r, _ in results[20:]) > 0
     final, err = results[-1]
     assert final.locked and not final.lost and trk.locks == 1 and trk.relocks == 0
     new = np.array([f not in ref_desired for f in final.ids.tolist()])
@@ -404,12 +413,12 @@ def test_subpixel_corners_on_a_checkerboard(method):
 
 def test_downsampler_methods():
     img = np.random.default_rng(0).integers(0, 255, (480, 640), dtype=np.uint8)
-    d = Downsampler((640, 480), (320, 240), "pyrdown")
+    d = Downsampler((640, 480), (320, 240))
     a, b = d(img), d(img)
     assert d.method == "pyrdown" and a is not b and a.shape == (240, 320)
     np.testing.assert_array_equal(a, cv2.pyrDown(img))
-    # the default: an exact half is the 2x2 mean (rounded), pixel i centred at 2i + 0.5
-    h = Downsampler((640, 480), (320, 240))
+    # 'area': an exact half is the 2x2 mean (rounded), pixel i centred at 2i + 0.5
+    h = Downsampler((640, 480), (320, 240), "area")
     assert h.method == "resize" and h.pixel_offset == 0.5
     mean = img.reshape(240, 2, 320, 2).astype(float).mean(axis=(1, 3))
     assert np.abs(h(img) - mean).max() <= 0.5
@@ -421,11 +430,11 @@ def test_downsampler_methods():
     np.testing.assert_allclose(r.to_processing(r.to_capture(p)), p, atol=1e-5)
     np.testing.assert_allclose(d.to_capture(p), [[20.0, 40.0]])
     np.testing.assert_allclose(h.to_capture(p), [[20.5, 40.5]])
-    with pytest.raises(ValueError, match="processing.downsample: 'pyrdown' needs exactly half"):
-        Downsampler((640, 480), (480, 320), "pyrdown")
+    with pytest.raises(ValueError, match="processing.downsample: expected 'auto' or 'area'"):
+        Downsampler((640, 480), (480, 320), "gauss")
 
 
-@pytest.mark.parametrize("method", ["area", "pyrdown"])
+@pytest.mark.parametrize("method", ["auto", "area"])
 def test_both_resamplers_track_the_roll_sequence(view, method):
     """Either resampler meets the tracking limits on the roll test (sigma = 1 noise)."""
     poses = roll_sequence(60)

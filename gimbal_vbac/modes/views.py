@@ -120,8 +120,8 @@ def _orb(n_features: int):
 
 
 def _downsample(image: np.ndarray, camera: CameraModel, size: tuple[int, int]):
-    """Capture frame -> stored size (INTER_AREA, the tracker's default resampler), and the
-    camera model of the result."""
+    """Capture frame -> stored size (as the tracker does by default: pyrDown for exact halves,
+    else INTER_AREA), and the camera model of the result."""
     if image.dtype != np.uint8 or image.ndim != 2:
         raise ViewError(f"image: expected a uint8 greyscale (height, width) array, got "
                         f"{image.dtype} of shape {image.shape}")
