@@ -81,6 +81,8 @@ _MODEL_SELECT_MARGIN_PX = 0.05
 # The local patch maps are recomputed from the homography every this many frames and carried
 # along by the frame-to-frame similarity in between (their drift stays far below 1 %).
 _J_REFRESH_FRAMES = 4
+# Fewest re-found tracks moving together that make a jerk (see FeatureTracker._prediction_was_off)
+_JERK_MIN_TRACKS = 8
 # Fixed RNG state of the USAC homography, so runs are reproducible.
 _USAC_SEED = 12345
 
@@ -522,6 +524,7 @@ class FeatureTracker:
         # frame-to-frame image motion of the last frame (similarity 2x3, processing px): the
         # prediction of the next LK pass; None when unknown (first frame, after a failure)
         self._motion: np.ndarray | None = None
+        self._predictable = True   # False after a frame whose motion was a jerk
         self.retracks = 0         # frames in which tracks lost by the predicted pass were re-searched
 
     def _usac_params(self, threshold_px: float) -> Any:
@@ -833,19 +836,52 @@ class FeatureTracker:
         on the full ``tracker.pyramid_levels``, so the trackable motion is that of the full
         pyramid either way.
         """
-        motion = self._motion if self.cfg.predict else None
+        motion = self._motion if self.cfg.predict and self._predictable else None
+        self._predictable = True
         if motion is None:
             q, good = self._lk_pass(proc, p0, None, self._lk_fw)
         else:
             init = (p0.reshape(-1, 2) @ motion[:, :2].T + motion[:, 2]).astype(np.float32)
-            q, good = self._lk_pass(proc, p0, init.reshape(-1, 1, 2), self._lk_predicted)
+            # (a copy: OpenCV writes the result into the initial positions it is given)
+            q, good = self._lk_pass(proc, p0, init.reshape(-1, 1, 2).copy(), self._lk_predicted)
             if not good.all():
+                # the lost ones (an occlusion edge, a feature leaving the image, or a jerk) are
+                # searched again from their old positions on the full pyramid
                 lost = np.flatnonzero(~good)
-                q[lost], good[lost] = self._lk_pass(proc, p0[lost], None, self._lk_fw)
+                q_l, good_l = self._lk_pass(proc, p0[lost], None, self._lk_fw)
+                q[lost], good[lost] = q_l, good_l
                 self.retracks += 1
+                if self._prediction_was_off(p0[lost].reshape(-1, 2)[good_l], q_l[good_l],
+                                            init[lost][good_l]):
+                    # a jerk: the re-found tracks moved elsewhere than predicted, so the
+                    # predicted pass's survivors may be wrong but self-consistent (LK stuck at
+                    # the prediction, its backward check started at the answer): they are
+                    # searched again too, and the jerk is no velocity to carry on
+                    kept = np.flatnonzero(~np.isin(np.arange(good.size), lost))
+                    q[kept], good[kept] = self._lk_pass(proc, p0[kept], None, self._lk_fw)
+                    self._predictable = False
         self._motion = similarity_2x3(p0.reshape(-1, 2)[good], q[good],
                                       self.cfg.ransac_threshold_px)
         return q, good
+
+    def _prediction_was_off(self, p_from: np.ndarray, q_found: np.ndarray,
+                            predicted: np.ndarray) -> bool:
+        """Whether the tracks the full search re-found (from p_from (n, 2) to q_found (n, 2))
+        moved together, elsewhere than ``predicted`` (n, 2): a jerk. The evidence must be a
+        common motion (a RANSAC similarity of at least _JERK_MIN_TRACKS of them) whose
+        inliers lie, in the median, more than ``tracker.fb_threshold_px`` from their
+        predictions. A few incoherent ones (tracks an occluder hides, matched anywhere) are
+        no evidence: the prediction holds."""
+        if len(q_found) < _JERK_MIN_TRACKS:
+            return False
+        M = similarity_2x3(p_from, q_found, self.cfg.ransac_threshold_px)
+        if M is None:
+            return False
+        inl = np.abs(p_from @ M[:, :2].T + M[:, 2] - q_found).max(1) <= self.cfg.ransac_threshold_px
+        if np.count_nonzero(inl) < max(_JERK_MIN_TRACKS, len(q_found) // 2):
+            return False
+        off = np.abs(q_found[inl] - predicted[inl]).max(1)
+        return float(np.median(off)) > self.cfg.fb_threshold_px
 
     def _lk_pass(self, proc: np.ndarray, p0: np.ndarray, init: np.ndarray | None,
                  params: dict) -> tuple[np.ndarray, np.ndarray]:

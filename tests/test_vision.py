@@ -112,6 +112,29 @@ def test_homography_maps_reference_to_current(roll_run):
     np.testing.assert_allclose(res.H_cur_to_ref, np.eye(3), atol=1e-12)
 
 
+@pytest.mark.parametrize("jump_deg", [3.0, 8.0])
+def test_predicted_pass_re_searches_a_sudden_jump(view, jump_deg):
+    """A steady pan, then a jerk the constant-velocity prediction cannot foresee (3 deg: ~15
+    processing px, 8 deg: ~39 px, far beyond the base level's +-4 px): the tracker searches
+    that frame again on the full pyramid, and the next one too (the jerk is no velocity to
+    carry on), and keeps what the full search alone keeps, as accurately; the steady frames
+    need no re-search."""
+    yaw = [0.2 * i for i in range(12)]
+    yaw += [yaw[-1] + jump_deg + 0.2 * i for i in range(1, 10)]
+    poses = [(rot(y, 0.5 * math.sin(i / 5), 0.0), 1.0) for i, y in enumerate(yaw)]
+    frames = [view.render(R, z) for R, z in poses]
+    predicted, full = tracker(), tracker(tracker__predict=False)
+    res_p = run(predicted, frames, GroundTruth(view, poses))
+    res_f = run(full, frames, GroundTruth(view, poses))
+    assert predicted.retracks == 1 and full.retracks == 0
+    for (rp, ep), (rf, ef) in zip(res_p[12:], res_f[12:]):
+        assert rp.locked and not rp.lost and rp.n >= rf.n - 2 and rp.n >= 75
+        assert np.median(ep) < 0.1 and np.percentile(ep, 95) < 0.5
+    steady = tracker()
+    run(steady, frames[:12], GroundTruth(view, poses[:12]))
+    assert steady.retracks == 0
+
+
 def test_result_fields_are_consistent(roll_run):
     trk, _, results, _ = roll_run
     res, _ = results[50]
