@@ -230,9 +230,10 @@ def _monomial_map(inv_z: float) -> np.ndarray:
 
 
 def _ls_workspace(n: int) -> np.ndarray:
-    """Scratch for :func:`_damped_ls_step` with N points: (N, 8), column 0 the constant 1."""
-    X = np.empty((n, 8))
-    X[:, 0] = 1.0
+    """Scratch for :func:`_damped_ls_step` with N points: (8, N), row 0 the constant 1 (rows,
+    not columns: each monomial is written contiguously)."""
+    X = np.empty((8, n))
+    X[0] = 1.0
     return X
 
 
@@ -269,23 +270,22 @@ def _damped_ls_step(s: np.ndarray, s_star: np.ndarray, choice: str, inv_z: float
     ``work``: optional workspace from :func:`_ls_workspace` (N), reused across frames.
     """
     n = s.shape[0]
-    X = work if work is not None and work.shape == (n, 8) else _ls_workspace(n)
-    x, y = s[:, 0], s[:, 1]
+    X = work if work is not None and work.shape == (8, n) else _ls_workspace(n)
+    st, sdt = s.T, s_star.T                              # (2, N) views
     if choice == "mean":
-        xd, yd = s_star[:, 0], s_star[:, 1]
-        np.add(s, s_star, out=X[:, 1:3])
-        np.multiply(x, y, out=X[:, 3])
-        X[:, 3] += xd * yd
-        np.multiply(s, s, out=X[:, 4:6])
-        X[:, 4:6] += s_star * s_star
-        X[:, 1:6] *= 0.5
+        np.add(st, sdt, out=X[1:3])
+        np.multiply(st[0], st[1], out=X[3])
+        X[3] += sdt[0] * sdt[1]
+        np.multiply(st, st, out=X[4:6])
+        X[4:6] += sdt * sdt
+        X[1:6] *= 0.5
     else:
-        pts = s if choice == "current" else s_star
-        X[:, 1:3] = pts
-        np.multiply(pts[:, 0], pts[:, 1], out=X[:, 3])
-        np.multiply(pts, pts, out=X[:, 4:6])
-    np.subtract(s, s_star, out=X[:, 6:8])
-    P = X[:, :6].T @ X                                   # (6, 8): B^T B | B^T ex | B^T ey
+        pts = st if choice == "current" else sdt
+        X[1:3] = pts
+        np.multiply(pts[0], pts[1], out=X[3])
+        np.multiply(pts, pts, out=X[4:6])
+    np.subtract(st, sdt, out=X[6:8])
+    P = X[:6] @ X.T                                      # (6, 8): B^T B | B^T ex | B^T ey
     C = _monomial_map(inv_z) @ M                         # (12, 3): [Cx; Cy]
     # J^T J = Cx^T G Cx + Cy^T G Cy and J^T e = Cx^T B^T ex + Cy^T B^T ey, G = B^T B
     JtJ = C.T @ (P[:, :6] @ C.reshape(2, 6, 3)).reshape(12, 3)
@@ -298,7 +298,7 @@ def _damped_ls_step(s: np.ndarray, s_star: np.ndarray, choice: str, inv_z: float
         if choice == "mean":
             L += _interaction_into(s, inv_z, np.empty((2 * n, 6)))
             L *= 0.5
-        return _damped_pinv(L @ M, mu) @ X[:, 6:8].reshape(-1)
+        return _damped_pinv(L @ M, mu) @ (s - s_star).reshape(-1)
     JtJ.flat[::4] += mu2
     return _inv_spd_small(JtJ) @ Jte
 
