@@ -38,7 +38,7 @@ import re
 import stat
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Union
+from typing import Any, Awaitable, Callable, Union
 
 from . import __version__
 from . import config as _config
@@ -837,6 +837,16 @@ class ControlClient:
         msg = str(reply.get("message", "error"))
         return CommandResult(False, f"{field}: {msg}" if field else msg)
 
+    def hold_last(self, t: Telemetry) -> None:
+        """Until this connection's first telemetry arrives, snapshot() returns ``t`` (a
+        reconnected UI keeps showing what it had, not a blank placeholder)."""
+        if self.telemetry_count == 0:
+            self._latest = t
+
+    async def wait_lost(self) -> None:
+        """Return once the connection is gone (server closed, crashed, or close() called)."""
+        await asyncio.wait({self._task})
+
     async def close(self) -> None:
         self._task.cancel()
         try:
@@ -885,3 +895,89 @@ class ControlClient:
             log.info("control client: connection lost: %s", exc)
         finally:
             self._lost()
+
+
+RECONNECT_MIN_S = 0.5
+RECONNECT_MAX_S = 5.0
+
+
+class ReconnectingClient:
+    """A :class:`ControllerHandle` that keeps a :class:`ControlClient` attached.
+
+    When the controller goes away (a restart by systemd, a crash), it tries ``connect()``
+    again after ``retry_min_s``, doubling the wait up to ``retry_max_s``, and renews the
+    subscription (``subscribe(client)``) on the new connection. Meanwhile ``connected`` is
+    False, ``snapshot()`` is the last telemetry received (the UI shows it as stale) and
+    commands are refused with a message saying so; nothing is queued for later.
+    ``reconnects`` counts the connections renewed, ``last_error`` says why the latest attempt
+    failed.
+    """
+
+    def __init__(self, client: ControlClient,
+                 connect: Callable[[], Awaitable[ControlClient]],
+                 subscribe: Callable[[ControlClient], Awaitable[Any]],
+                 retry_min_s: float = RECONNECT_MIN_S, retry_max_s: float = RECONNECT_MAX_S):
+        self._client = client
+        self._connect = connect
+        self._subscribe = subscribe
+        self.retry_min_s, self.retry_max_s = retry_min_s, retry_max_s
+        self.reconnects = 0
+        self.last_error = ""
+        self._task = asyncio.get_running_loop().create_task(self._keep_attached())
+
+    @property
+    def connected(self) -> bool:
+        return self._client.connected
+
+    @property
+    def server_info(self) -> dict[str, Any]:
+        return self._client.server_info
+
+    @property
+    def where(self) -> str:
+        return self._client.where
+
+    def snapshot(self) -> Telemetry:
+        return self._client.snapshot()
+
+    async def command(self, cmd: Command) -> CommandResult:
+        if not self._client.connected:
+            why = f": {self.last_error}" if self.last_error else ""
+            return CommandResult(False, f"not connected to the controller ({self.where}); "
+                                        f"reconnecting{why}")
+        return await self._client.command(cmd)
+
+    async def _keep_attached(self) -> None:
+        while True:
+            await self._client.wait_lost()
+            log.info("control client: %s lost, reconnecting", self.where)
+            delay = self.retry_min_s
+            while True:
+                await asyncio.sleep(delay)
+                delay = min(2.0 * delay, self.retry_max_s)
+                try:
+                    client = await self._connect()
+                except (ControllerNotRunning, ConnectionError, OSError) as exc:
+                    self.last_error = str(exc)
+                    continue
+                try:
+                    await self._subscribe(client)
+                except (ConnectionError, ValueError, asyncio.TimeoutError) as exc:
+                    self.last_error = f"subscribe: {exc}"
+                    await client.close()
+                    continue
+                client.hold_last(self._client.snapshot())
+                await self._client.close()
+                self._client = client
+                self.reconnects += 1
+                self.last_error = ""
+                log.info("control client: reconnected to %s", self.where)
+                break
+
+    async def close(self) -> None:
+        self._task.cancel()
+        try:
+            await self._task
+        except asyncio.CancelledError:
+            pass
+        await self._client.close()

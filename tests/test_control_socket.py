@@ -16,7 +16,8 @@ import pytest
 from fake_controller import FakeController, make_telemetry
 from gimbal_vbac.config import TelemetryConfig
 from gimbal_vbac.control_socket import (ControlClient, ControllerNotRunning, ControlServer,
-                                        ControlSocketError, ProtocolError, parse_request)
+                                        ControlSocketError, ProtocolError, ReconnectingClient,
+                                        parse_request)
 from gimbal_vbac.telemetry import Command, CommandKind, State
 
 
@@ -379,6 +380,74 @@ async def test_client_sees_the_server_go_away(tmp_path, fake):
     res = await c.command(Command(CommandKind.HOLD))
     assert not res.ok and "not connected" in res.message
     await c.close()
+
+
+async def _until(pred, timeout_s: float = 3.0) -> bool:
+    for _ in range(int(timeout_s / 0.01)):
+        if pred():
+            return True
+        await asyncio.sleep(0.01)
+    return pred()
+
+
+async def test_hold_last_shows_the_old_telemetry_until_the_first_new_one(server):
+    c = await ControlClient.connect(server.path)
+    assert c.snapshot().frame_index == -1                       # the placeholder
+    old = make_telemetry(State.HOLD)
+    c.hold_last(old)
+    await asyncio.sleep(0.05)
+    assert c.snapshot() is old                                  # not subscribed: still it
+    await c.subscribe(20.0)
+    assert await _until(lambda: c.telemetry_count > 0)
+    assert c.snapshot() is not old and c.snapshot().state is State.IDLE
+    c.hold_last(old)                                            # too late: ignored
+    assert c.snapshot() is not old
+    await c.close()
+
+
+async def test_reconnecting_client_reattaches_after_a_controller_restart(tmp_path, fake):
+    """The controller goes away and comes back on the same path: the client keeps the last
+    telemetry and refuses commands meanwhile (saying why), retries with back-off, then
+    resubscribes and works again."""
+    cfg = tcfg(tmp_path, max_rate_hz=20.0)
+    srv = ControlServer(fake, cfg)
+    await srv.start()
+    subscribed = []
+
+    async def connect():
+        return await ControlClient.connect(cfg.socket_path)
+
+    async def subscribe(c):
+        subscribed.append(c)
+        return await c.subscribe(20.0)
+
+    first = await connect()
+    await subscribe(first)
+    rc = ReconnectingClient(first, connect, subscribe, retry_min_s=0.02, retry_max_s=0.08)
+    assert await _until(lambda: rc.snapshot().frame_index >= 0)
+    await srv.close()
+    assert await _until(lambda: not rc.connected)
+    last = rc.snapshot()
+    res = await rc.command(Command(CommandKind.HOLD))
+    assert not res.ok and "not connected to the controller" in res.message
+    assert "reconnecting" in res.message
+    await asyncio.sleep(0.2)                       # several attempts, nothing listening
+    assert "no controller running" in rc.last_error and rc.reconnects == 0
+    assert rc.snapshot() is last                   # the last telemetry stays on show
+    srv = ControlServer(fake, cfg)
+    await srv.start()
+    assert await _until(lambda: rc.connected and rc.reconnects == 1)
+    assert len(subscribed) == 2 and rc.last_error == ""
+    # never the placeholder of a fresh connection (frame -1): the last telemetry is held
+    # until the new connection's first, which then flows again
+    assert rc.snapshot().frame_index >= last.frame_index
+    assert await _until(lambda: rc.snapshot() is not last)
+    res = await rc.command(Command(CommandKind.HOLD))
+    assert res.ok, res.message
+    assert fake.commands[-1].kind is CommandKind.HOLD
+    await rc.close()
+    assert not rc.connected
+    await srv.close()
 
 
 def test_mode_telemetry_round_trips_through_json():

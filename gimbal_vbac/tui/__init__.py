@@ -154,10 +154,21 @@ def _cmd_tui(args: argparse.Namespace) -> int:
 
 async def attach(socket_path: str | Path, *, config_path: str | Path | None = None,
                  refresh_hz: float = 10.0, headless: bool = False) -> int:
-    """Connect to the controller at ``socket_path`` and run the UI on it; the exit status."""
-    from ..control_socket import ControlClient, ControllerNotRunning
+    """Connect to the controller at ``socket_path`` and run the UI on it; the exit status.
+
+    Once attached the UI stays up when the controller goes away (a service restart): the
+    client reconnects on its own (control_socket.ReconnectingClient) and the UI shows the
+    link to the controller as down meanwhile."""
+    from ..control_socket import ControlClient, ControllerNotRunning, ReconnectingClient
+
+    async def connect() -> ControlClient:
+        return await ControlClient.connect(socket_path)
+
+    async def subscribe(c: ControlClient) -> float:
+        return await c.subscribe(refresh_hz, preview=True)
+
     try:
-        client = await ControlClient.connect(socket_path)
+        client = await connect()
     except ControllerNotRunning as exc:
         print(f"gimbal-vbac tui: {exc}; start it with `gimbal-vbac run` (or the "
               f"gimbal-vbac service)", file=sys.stderr)
@@ -166,9 +177,16 @@ async def attach(socket_path: str | Path, *, config_path: str | Path | None = No
         print(f"gimbal-vbac tui: cannot attach to the controller: {exc}", file=sys.stderr)
         return EXIT_FAILURE
     try:
-        await client.subscribe(refresh_hz, preview=True)
+        await subscribe(client)
+    except (ConnectionError, ValueError) as exc:
+        await client.close()
+        print(f"gimbal-vbac tui: cannot subscribe to the controller's telemetry: {exc}",
+              file=sys.stderr)
+        return EXIT_FAILURE
+    handle = ReconnectingClient(client, connect, subscribe)
+    try:
         config_path = config_path or client.server_info.get("config_path")
-        return await run_tui_async(client, config_path=config_path, refresh_hz=refresh_hz,
+        return await run_tui_async(handle, config_path=config_path, refresh_hz=refresh_hz,
                                    headless=headless)
     finally:
-        await client.close()
+        await handle.close()
