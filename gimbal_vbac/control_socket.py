@@ -848,11 +848,7 @@ class ControlClient:
         await asyncio.wait({self._task})
 
     async def close(self) -> None:
-        self._task.cancel()
-        try:
-            await self._task
-        except asyncio.CancelledError:
-            pass
+        await _cancel(self._task)
         self._writer.close()
         try:
             await self._writer.wait_closed()
@@ -895,6 +891,15 @@ class ControlClient:
             log.info("control client: connection lost: %s", exc)
         finally:
             self._lost()
+
+
+async def _cancel(task: asyncio.Task) -> None:
+    """Cancel ``task`` and wait until it has ended."""
+    task.cancel()
+    try:
+        await task
+    except asyncio.CancelledError:
+        pass
 
 
 RECONNECT_MIN_S = 0.5
@@ -975,9 +980,5 @@ class ReconnectingClient:
                 break
 
     async def close(self) -> None:
-        self._task.cancel()
-        try:
-            await self._task
-        except asyncio.CancelledError:
-            pass
+        await _cancel(self._task)
         await self._client.close()
