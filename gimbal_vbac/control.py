@@ -84,8 +84,9 @@ class ServoModel:
         self._grid = None
 
     # The state is kept as tuples of 3 floats, not arrays: every propagated segment is a few
-    # operations per joint, where numpy's per-call cost (1-3 us) would be most of a frame's
-    # servo model (measured 27 -> ~8 us a frame in the pipeline). Arrays at the interface.
+    # operations per joint, where numpy's per-call cost (1-3 us) is most of the work
+    # (advance + at + command, a frame's use: 27 -> 15 us without the period grid, 20 -> 15
+    # us with it, measured standalone). Arrays at the interface.
 
     def reset(self, q_rad: np.ndarray, t_s: float) -> None:
         q = tuple(np.asarray(q_rad, dtype=float).reshape(3).tolist())
@@ -371,7 +372,7 @@ class ControlCore:
             # used: the gap is mostly servo ripple and prediction noise, not the disturbance.
             beta = 1.0 - math.exp(-self.correction_gain * dt_s)
             # Per joint in Python floats: on 3-vectors each numpy call (1-3 us) costs more than
-            # its arithmetic; this tail took ~0.06 ms a frame in the pipeline as array code.
+            # its arithmetic, and as array code this tail was ~25 of them a frame.
             h = horizon
             q_prev = self.q_cmd.tolist()
             rate_prev = self.q_rate.tolist()

@@ -5,14 +5,18 @@ processing size (``cv2.pyrDown`` for an exact half, else ``cv2.resize`` INTER_AR
 INTER_AREA always with ``processing.downsample: area``; K is scaled to match, see
 :meth:`CameraModel.scaled_to`):
 
-1. **flow**: pyramidal Lucas-Kanade from the previous frame (window, levels and termination
-   from ``tracker.*``), then the backward pass for the forward-backward check. The backward
-   pass starts at the original positions (``OPTFLOW_USE_INITIAL_FLOW``) and runs on the base
-   level only: a correct forward track leaves nothing to search for, a wrong one does not
-   converge back. OpenCV's Python binding does not accept the pyramids of
-   ``cv2.buildOpticalFlowPyramid`` (checked with OpenCV 5.1: "Expected Ptr<cv::UMat> for
-   argument 'prevImg'"), so they cannot be shared between passes; skipping the backward
-   pyramid is what makes the check cheap (about a third of a full backward pass).
+1. **flow**: Lucas-Kanade from the previous frame (window and termination from
+   ``tracker.*``), then the backward pass for the forward-backward check. The forward pass
+   starts where the last frame's image motion (a RANSAC similarity, constant velocity)
+   carries each feature and searches the base level only (``tracker.predict``,
+   ``tracker.predicted_levels``); what it loses is searched again on the full pyramid
+   (``tracker.pyramid_levels``), and all of it when the re-found tracks show a jerk (see
+   :meth:`FeatureTracker._flow`). The backward pass starts at the original positions
+   (``OPTFLOW_USE_INITIAL_FLOW``) and runs on the base level only: a correct forward track
+   leaves nothing to search for, a wrong one does not converge back. OpenCV's Python binding
+   does not accept the pyramids of ``cv2.buildOpticalFlowPyramid`` (checked with OpenCV 5.1:
+   "Expected Ptr<cv::UMat> for argument 'prevImg'"), so they cannot be shared between
+   passes; skipping pyramids is what makes both passes cheap.
 2. **refine**: LK from frame to frame has a bias that grows with the rotation between frames
    (the patch rotates inside its window), and a bias repeated every frame accumulates into
    drift (about 1.3 px median over the 100-frame roll test without this step). Each feature
@@ -20,8 +24,8 @@ INTER_AREA always with ``processing.downsample: area``; K is scaled to match, se
    patch by an inverse-compositional Gauss-Newton step on the translation
    (``tracker.refine_iterations``), the patch sampled through its local warp: birth frame ->
    reference -> previous frame (undistort, homographies, distort: one 2x2 map per feature),
-   turned by this frame's image rotation and scale (a RANSAC similarity of the LK
-   displacements, cv2.estimateAffinePartial2D). The error no longer accumulates: each frame
+   turned by this frame's image rotation and scale (the RANSAC similarity of the LK
+   displacements, cv2.estimateAffinePartial2D, that also predicts the next frame). The error no longer accumulates: each frame
    measures the position against the birth patch. Patches whose normalized cross-correlation
    with it falls below ``tracker.min_ncc`` are dropped.
 3. **model**: the refined points are undistorted to normalized x, y (cv2.undistortPoints; the
@@ -831,7 +835,7 @@ class FeatureTracker:
         motion carries each feature (constant velocity) and searches only
         ``tracker.predicted_levels`` levels: the usual residual motion of a stabilised view
         is a pixel or two, and each pyramid level skipped saves its resampling and
-        per-point iterations (0 instead of 3 levels: ~0.09 ms of ~0.3 here). Tracks that
+        per-point iterations (0 instead of 3 levels: the flow stage 0.33 -> 0.19 ms here). Tracks that
         fail there (a jerk, an occlusion edge) are searched again from their old positions
         on the full ``tracker.pyramid_levels``, so the trackable motion is that of the full
         pyramid either way.
@@ -847,7 +851,7 @@ class FeatureTracker:
             if not good.all():
                 # the lost ones (an occlusion edge, a feature leaving the image, or a jerk) are
                 # searched again from their old positions on the full pyramid
-                lost = np.flatnonzero(~good)
+                kept, lost = np.flatnonzero(good), np.flatnonzero(~good)
                 q_l, good_l = self._lk_pass(proc, p0[lost], None, self._lk_fw)
                 q[lost], good[lost] = q_l, good_l
                 self.retracks += 1
@@ -857,7 +861,6 @@ class FeatureTracker:
                     # predicted pass's survivors may be wrong but self-consistent (LK stuck at
                     # the prediction, its backward check started at the answer): they are
                     # searched again too, and the jerk is no velocity to carry on
-                    kept = np.flatnonzero(~np.isin(np.arange(good.size), lost))
                     q[kept], good[kept] = self._lk_pass(proc, p0[kept], None, self._lk_fw)
                     self._predictable = False
         self._motion = similarity_2x3(p0.reshape(-1, 2)[good], q[good],
