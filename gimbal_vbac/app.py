@@ -15,6 +15,10 @@ States (telemetry.State):
     FAULT: camera or link lost: no setpoints (the firmware's failsafe takes over), the
            tracker keeps its reference; back to RECOVER/HOLD when both are up again.
 
+Control modes (centre, slew, DCT; docs/modes.md) live in :class:`modes.runner.ModeRunner`
+(``Controller.modes``): it decides per frame whether a mode drives the setpoint, through the
+controller's :class:`modes.runner.ModeHost` side (core, tracker, clock, state).
+
 Time: every frame carries its capture stamp (``Frame.t_capture_s``) on the controller clock;
 the law integrates with the time between processed frames and predicts with the measured
 capture-to-write latency.
@@ -41,8 +45,8 @@ from .config import Config, parse_config
 from .control import ControlCore, ControlOutput, rotation_error_deg
 from .frames import Frame, SourceError
 from .link import LinkError, SerialLink
-from .modes import (MODES, CentreController, DctController, SlewController, TargetError,
-                    TargetSelector, ViewError, ViewStore, controller_for, make_view)
+from .modes import TargetError
+from .modes.runner import ModeRunner
 from .recorder import STAGES, Recorder
 from .servo_map import pulse_us_to_angle, servo_arrays
 from .telemetry import Command, CommandKind, CommandResult, LinkStatus, State, Telemetry
@@ -146,25 +150,12 @@ class Controller:
         self._last_out: Optional[ControlOutput] = None
         self._last_result: Optional[TrackResult] = None
         self._index_prev = -1
+        self._move_to: Optional[np.ndarray] = None    # move_joints target (state HOME)
+        self._last_image: Optional[np.ndarray] = None
         # control modes (docs/modes.md): the mode controllers work on capture pixels
         size = tuple(int(v) for v in source.size)
         self.camera_capture = camera if tuple(camera.size) == size else camera.scaled_to(*size)
-        self.mode = cfg.control.mode
-        self._mode_ctls: dict[str, Any] = {}
-        self.selector = TargetSelector(cfg, self.camera_capture)
-        self.views = ViewStore(cfg.modes.views.directory)
-        self._view_names: tuple[str, ...] = ()
-        self._refresh_views()
-        self._move_to: Optional[np.ndarray] = None    # move_joints target (state HOME)
-        self._slewing = False             # a goto_view is running (SlewController drives)
-        self._dct_active = False          # the DCT controller drives (state HOLD)
-        self._dct_pending = False         # take the next frame as the DCT reference
-        # The sim supplies the DCT reference rendered at the reference pose (--initial-offset-deg);
-        # None: the current frame on entering the mode.
-        self.dct_reference: Optional[np.ndarray] = None
-        self._last_image: Optional[np.ndarray] = None
-        self._mode_reason = ""
-        self.mode_log: list[tuple[float, str, str]] = []   # (time, event, detail), for the sim
+        self.modes = ModeRunner(self, self.camera_capture)
         self._snap = Telemetry(state=self.state, gains=self.core.gains, law=self.core.law,
                                joint_lower_deg=cfg.kinematics.joint_lower_deg,
                                joint_upper_deg=cfg.kinematics.joint_upper_deg,
@@ -201,6 +192,22 @@ class Controller:
         enable): a request/reply exchange, not a wait. The virtual-time simulator holds time
         still meanwhile, so the outcome does not depend on how fast the machine is."""
         return self._arming
+
+    # ------------------------------------------------------------------ for the modes (ModeHost)
+
+    @property
+    def link_ready(self) -> bool:
+        return self._link_ready
+
+    @property
+    def last_image(self) -> Optional[np.ndarray]:
+        return self._last_image
+
+    def set_state(self, state: State, why: str) -> None:
+        self._set_state(state, why)
+
+    def count_lock(self) -> None:
+        self.stats.locks += 1
 
     # ------------------------------------------------------------------ main loop
 
@@ -320,13 +327,7 @@ class Controller:
         if self.state is not State.FAULT:
             self._resume_state = State.RECOVER if self.tracker.locked else (
                 State.ACQUIRE if self.state is not State.IDLE else State.IDLE)
-            if self._slewing:             # a timed plan cannot survive the gap
-                ctl = self.mode_controller("slew")
-                ctl.cancel(f"fault: {reason}")
-                self._mode_reason = ctl.reason
-                self._slewing = False
-                self.core.reset(np.array(ctl.q_cmd, float), self.clock.now())
-                self._mode_event("slew_failed", ctl.reason)
+            self.modes.fault(reason)
             self.stats.faults += 1
             self._set_state(State.FAULT, reason)
         self._fault_reason = reason
@@ -361,7 +362,7 @@ class Controller:
         self._link_was_up = self.link.connected and self._link_ready
         if self.state is State.FAULT and self._camera_ok and (up or self.link is None):
             self._set_state(self._resume_state, "resumed")
-            self._modes_resume()
+            self.modes.resume()
 
     async def _keep_link(self) -> None:
         """Connect (retrying with back-off), then clear a latched failsafe and enable.
@@ -491,20 +492,7 @@ class Controller:
         return float(math.sqrt(np.mean(np.sum(d * d, axis=1))) * f)
 
     def _state_step(self, res: TrackResult, frame: Frame, dt: float) -> ControlOutput:
-        s = self.state
-        if s not in (State.FAULT, State.HOME):
-            if self._slewing:
-                return self._slew_step(res, frame, dt)
-            if self.mode == "dct":
-                out = self._dct_step(res, frame, dt)
-                if out is not None:
-                    return out
-        out = self._hold_state_step(res, frame, dt)
-        if self.mode == "centre" and self.state is State.HOLD and self.selector.acquired:
-            return self._centre_step(res, frame, dt)
-        return out
-
-    # -- modes ---------------------------------------------------------------------------
+        return self.modes.step(res, frame, dt, self._hold_state_step)
 
     def move_joints(self, q_rad) -> None:
         """Host-side joint move (as homing) to ``q_rad`` (clamped), then IDLE (the sim's
@@ -512,170 +500,6 @@ class Controller:
         self.tracker.unlock()
         self._move_to = np.clip(np.asarray(q_rad, float), self.core.lower_rad, self.core.upper_rad)
         self._set_state(State.HOME, "moving")
-
-    def mode_controller(self, mode: Optional[str] = None):
-        """The (cached) controller of ``mode`` (default: the current one); None for hold."""
-        mode = self.mode if mode is None else mode
-        if mode == "hold":
-            return None
-        if mode not in self._mode_ctls:
-            self._mode_ctls[mode] = controller_for(self.cfg, self.camera_capture, mode)
-        return self._mode_ctls[mode]
-
-    def _sync_core(self, out: ControlOutput) -> ControlOutput:
-        """A mode produced the setpoint: the core keeps it (continuity, servo model)."""
-        self.core.q_cmd = np.array(out.q_cmd_rad, float)
-        self.core.q_rate = np.array(out.q_rate_rad_s, float)
-        return out
-
-    def _mode_event(self, event: str, detail: str = "") -> None:
-        self.mode_log.append((self.clock.now(), event, detail))
-
-    def _centre_step(self, res: TrackResult, frame: Frame, dt: float) -> ControlOutput:
-        ctl: CentreController = self.mode_controller("centre")
-        return self._sync_core(ctl.step(self.selector.locate(res, frame.image),
-                                        frame.t_capture_s, dt))
-
-    def _acquire_target(self, res: Optional[TrackResult], rect=None) -> str:
-        """Make the features in ``rect`` (capture px; None: the cluster) the centre target."""
-        if res is None or res.n == 0:
-            raise TargetError("no tracked features yet")
-        image = self._last_image
-        self.selector.acquire(res, rect, image)
-        ctl: CentreController = self.mode_controller("centre")
-        ctl.reset(self.core.q_cmd, self.clock.now())
-        self._mode_event("target", "cluster" if rect is None else str(tuple(round(v, 1) for v in rect)))
-        return f"target: {self.selector.n_points} features"
-
-    def _dct_step(self, res: TrackResult, frame: Frame, dt: float) -> Optional[ControlOutput]:
-        """DCT mode: enter from IDLE-on-request/ACQUIRE/RECOVER (no tracker lock needed)."""
-        ctl: DctController = self.mode_controller("dct")
-        if not self._dct_active:
-            want = self._dct_pending or self.state in (State.ACQUIRE, State.RECOVER, State.HOLD)
-            if not want or not self._link_ready:
-                return None
-            ref = self.dct_reference if self.dct_reference is not None else frame.image
-            ctl.set_reference(ref)
-            ctl.reset(self.core.q_cmd, frame.t_capture_s)
-            self._dct_active, self._dct_pending = True, False
-            self._mode_event("dct_start")
-            self._set_state(State.HOLD, "DCT servoing")
-            return self.core.hold()
-        if self.state is not State.HOLD:
-            self._set_state(State.HOLD, "DCT servoing")
-        return self._sync_core(ctl.step(frame.image, frame.t_capture_s, dt))
-
-    def _slew_step(self, res: TrackResult, frame: Frame, dt: float) -> ControlOutput:
-        ctl: SlewController = self.mode_controller("slew")
-        t = frame.t_capture_s - self.cfg.control.feedforward.camera_latency_s
-        out = self._sync_core(ctl.step(res, t, dt, frame.image))
-        if ctl.relock_requested and ctl.phase != "track":
-            try:
-                self.tracker.relock() if self.tracker.locked else self.tracker.lock()
-            except LockError as exc:
-                log.debug("slew relock: %s", exc)
-        if ctl.done:
-            self._slewing = False
-            self._relock_or_idle(frame.t_capture_s, f"slew to {ctl.view.name!r} done"
-                                 + ("" if ctl.converged else f" ({ctl.reason})"))
-            self._mode_event("slew_done", ctl.reason)
-        elif ctl.failed:
-            self._slewing = False
-            self._mode_reason = ctl.reason
-            self._relock_or_idle(frame.t_capture_s, f"slew failed: {ctl.reason}")
-            self._mode_event("slew_failed", ctl.reason)
-        return out
-
-    def _modes_resume(self) -> None:
-        """Back from FAULT: the active mode continues from the setpoint the link re-armed
-        with (its target / DCT reference are kept)."""
-        t = self.clock.now()
-        if self._dct_active:
-            self.mode_controller("dct").reset(self.core.q_cmd, t)
-        if self.mode == "centre" and self.selector.acquired:
-            self.mode_controller("centre").reset(self.core.q_cmd, t)
-
-    def _relock_or_idle(self, t: float, why: str) -> None:
-        """End of a slew: hold the view reached (a fresh tracker reference) or, without
-        enough features, hold the setpoint in IDLE."""
-        self.core.reset(self.core.q_cmd, t)
-        try:
-            self.tracker.relock() if self.tracker.locked else self.tracker.lock()
-        except LockError as exc:
-            self._set_state(State.IDLE, f"{why}; cannot lock: {exc}")
-            return
-        self.stats.locks += 1
-        self._set_state(State.HOLD, why)
-
-    def _leave_mode(self, t: float) -> None:
-        """Hand the setpoint back to the hold law (continuous)."""
-        ctl = self.mode_controller()
-        if ctl is not None:
-            self.core.reset(np.array(ctl.q_cmd, float), t)
-        if self._slewing:
-            self.mode_controller("slew").cancel("mode changed")
-        if self.mode in ("dct", "centre") and self.tracker.locked:
-            try:              # the hold law holds the view reached, not an old reference
-                self.tracker.relock()
-            except LockError:
-                self.tracker.unlock()
-        self._slewing = self._dct_active = self._dct_pending = False
-        self.selector.release()
-
-    def set_mode(self, mode: str) -> str:
-        if mode not in MODES:
-            raise ValueError(f"mode: expected one of {', '.join(MODES)}, got {mode!r}")
-        if mode == self.mode and not self._slewing:
-            return f"mode {mode}"
-        t = self.clock.now()
-        self._leave_mode(t)
-        self.mode = mode
-        self._mode_reason = ""
-        ctl = self.mode_controller()
-        if ctl is not None:
-            ctl.reset(self.core.q_cmd, t)
-        self._mode_event("mode", mode)
-        msg = f"mode {mode}"
-        if mode == "dct":
-            if self.state in (State.IDLE, State.ACQUIRE, State.HOLD, State.RECOVER):
-                self._dct_pending = True
-        elif mode == "centre" and self.state is State.HOLD:
-            try:
-                msg += "; " + self._acquire_target(self._last_result)
-            except TargetError as exc:
-                msg += f"; no target yet ({exc})"
-        if mode != "dct" and self.state is State.HOLD and not self.tracker.locked:
-            self._set_state(State.ACQUIRE, msg)     # leaving DCT: the hold law needs a lock
-        return msg
-
-    def _refresh_views(self) -> None:
-        try:
-            self._view_names = tuple(self.views.names())
-        except ViewError as exc:
-            log.warning("%s", exc)
-            self._view_names = ()
-
-    def save_view(self, name: str):
-        if self._last_image is None:
-            raise ViewError("no frame yet")
-        view = make_view(name, self.core.q_cmd, self._last_image, self.camera_capture,
-                         self.cfg.modes.views)
-        path = self.views.save(view)
-        self._refresh_views()
-        self._mode_event("save_view", name)
-        return path
-
-    def goto_view(self, name: str) -> str:
-        view = self.views.load(name)          # ViewError: one line
-        if self.mode != "slew":
-            self.set_mode("slew")
-        ctl: SlewController = self.mode_controller("slew")
-        t = self.clock.now() - self.cfg.control.feedforward.camera_latency_s
-        ctl.start(view, self.core.q_cmd, t)
-        self._slewing = True
-        self._mode_reason = ""
-        self._mode_event("goto_view", name)
-        return f"slewing to {name!r}"
 
     def _hold_state_step(self, res: TrackResult, frame: Frame, dt: float) -> ControlOutput:
         s = self.state
@@ -692,14 +516,10 @@ class Controller:
                     self.stats.locks += 1
                     self.core.reset(self.core.q_cmd, frame.t_capture_s)
                     self._set_state(State.HOLD, f"locked on {res.n} features")
-                    if self.mode == "centre" and not self.selector.acquired:
-                        try:
-                            self._acquire_target(res)
-                        except TargetError as exc:
-                            log.debug("centre target: %s", exc)
+                    self.modes.locked(res)
             return self.core.hold()
         if s is State.HOLD:
-            if self.mode == "centre" and self.selector.acquired:
+            if self.modes.centring:
                 return self.core.hold()       # the centre law drives (its own lost/search)
             if res.lost or not res.locked:
                 self._set_state(State.RECOVER, f"only {res.n_inliers} features")
@@ -768,21 +588,12 @@ class Controller:
             return CommandResult(True, "servos on" if k is CommandKind.ENABLE else "servos off")
         if self.state is State.FAULT and k is not CommandKind.RELEASE:
             return CommandResult(False, f"in FAULT ({self._fault_reason})")
-        if k is CommandKind.HOLD and self.mode == "dct":
-            if self._dct_active:
-                return CommandResult(True, "already servoing (DCT)")
-            self._dct_pending = True
-            return CommandResult(True, "DCT: the next frame is the reference")
+        if k is CommandKind.HOLD:
+            dct = self.modes.hold_requested()
+            if dct is not None:
+                return dct
         if k in (CommandKind.RELEASE, CommandKind.REACQUIRE, CommandKind.HOME):
-            if self._slewing:
-                self.mode_controller("slew").cancel(k.value)
-                self._slewing = False
-            if self._dct_active or self._dct_pending:
-                self.core.reset(self.mode_controller("dct").q_cmd, self.clock.now())
-                self._dct_active = self._dct_pending = False
-            if self.selector.acquired and self.mode == "centre":
-                self.core.reset(self.mode_controller("centre").q_cmd, self.clock.now())
-                self.selector.release()
+            self.modes.stop(k.value)
         if k is CommandKind.HOLD:
             if self.tracker.locked:
                 return CommandResult(True, "already holding")
@@ -794,12 +605,8 @@ class Controller:
             self.stats.locks += 1
             self.core.reset(self.core.q_cmd, self.clock.now())
             self._set_state(State.HOLD, "hold")
-            if self.mode == "centre" and not self.selector.acquired:
-                try:
-                    self._acquire_target(self._last_result)
-                except TargetError as exc:
-                    return CommandResult(True, f"holding; no centre target ({exc})")
-            return CommandResult(True, "holding")
+            note = self.modes.locked(self._last_result)
+            return CommandResult(True, f"holding; {note}" if note else "holding")
         if k is CommandKind.RELEASE:
             self.tracker.unlock()
             self._set_state(State.IDLE, "released")
@@ -813,15 +620,13 @@ class Controller:
             self.tracker.unlock()
             self._set_state(State.HOME, "homing")
             return CommandResult(True, "homing")
-        if k is CommandKind.SET_MODE:
-            return CommandResult(True, self.set_mode(cmd.args["mode"]))
         if k is CommandKind.SELECT_TARGET:
-            if self.mode != "centre":
-                self.set_mode("centre")
+            if self.modes.mode != "centre":
+                self.modes.set_mode("centre", self._last_result)
             rect = cmd.args.get("rect_px")
             try:
-                msg = self._acquire_target(self._last_result,
-                                           None if rect is None else tuple(map(float, rect)))
+                msg = self.modes.acquire_target(self._last_result,
+                                                None if rect is None else tuple(map(float, rect)))
             except TargetError as exc:
                 return CommandResult(False, f"select_target: {exc}")
             if self.state is not State.HOLD:
@@ -834,31 +639,9 @@ class Controller:
                 self.core.reset(self.core.q_cmd, self.clock.now())
                 self._set_state(State.HOLD, msg)
             return CommandResult(True, msg)
-        if k is CommandKind.SAVE_VIEW:
-            try:
-                path = self.save_view(cmd.args["name"])
-            except ViewError as exc:
-                return CommandResult(False, f"save_view: {exc}")
-            return CommandResult(True, f"view {cmd.args['name']!r} saved to {path}",
-                                 {"views": list(self._view_names)})
-        if k is CommandKind.GOTO_VIEW:
-            try:
-                return CommandResult(True, self.goto_view(cmd.args["name"]))
-            except ViewError as exc:
-                return CommandResult(False, f"goto_view: {exc}")
-        if k is CommandKind.LIST_VIEWS:
-            self._refresh_views()
-            names = list(self._view_names)
-            return CommandResult(True, f"{len(names)} views" + (": " + ", ".join(names) if names else ""),
-                                 {"views": names})
-        if k is CommandKind.DELETE_VIEW:
-            try:
-                self.views.delete(cmd.args["name"])
-            except ViewError as exc:
-                return CommandResult(False, f"delete_view: {exc}")
-            self._refresh_views()
-            return CommandResult(True, f"view {cmd.args['name']!r} deleted",
-                                 {"views": list(self._view_names)})
+        res = self.modes.command(k, cmd.args, self._last_result)
+        if res is not None:
+            return res
         return CommandResult(False, f"unknown command {k}")
 
     # ------------------------------------------------------------------ telemetry
@@ -905,41 +688,11 @@ class Controller:
             at_limit=tuple(bool(x) for x in o.at_limit) if o is not None else (False,) * 3,
             gains=self.core.gains, law=self.core.law, link=link,
             image_size=self.tracker.down.processing_size, points_px=pts, desired_px=des,
-            preview=preview, message=self.message, **self._mode_telemetry(now))
+            preview=preview, message=self.message,
+            **self.modes.telemetry(now, tuple(int(v) for v in self.source.size),
+                                   self.tracker.down.to_processing))
         if self.notifier is not None:
             self.notifier.update(self._snap)
-
-    def _mode_telemetry(self, now: float) -> dict:
-        d: dict[str, Any] = dict(mode=self.mode, mode_reason=self._mode_reason,
-                                 capture_size=tuple(int(v) for v in self.source.size),
-                                 views=self._view_names)
-        ctl = self._mode_ctls.get(self.mode)
-        if self.mode == "centre" and ctl is not None:
-            d["mode_phase"] = ctl.phase if self.selector.acquired else "no target"
-            box = self.selector.region_px()
-            if box is not None:
-                a = self.tracker.down.to_processing(np.array([box[:2], box[2:]], float))
-                d["target_box"] = tuple(float(v) for v in a.reshape(-1))
-        elif self.mode == "slew" and ctl is not None:
-            d["mode_phase"] = ctl.phase
-            d["mode_reason"] = ctl.reason or self._mode_reason
-            d["slew_planned_s"] = ctl.planned_time_s if ctl.planned_time_s > 0 else math.nan
-            t = now - self.cfg.control.feedforward.camera_latency_s
-            if ctl.phase == "point" and ctl._joint is not None:
-                d["slew_progress"] = 0.5 * min(1.0, max(0.0, (t - ctl._joint.t0_s) / ctl._joint.duration_s))
-            elif ctl.phase == "match":
-                d["slew_progress"] = 0.5 if ctl._pointed else 0.0
-            elif ctl.phase == "track" and ctl.plan is not None:
-                p = float(ctl.plan.progress(t)[0])
-                d["slew_progress"] = (0.5 + 0.5 * p) if ctl._pointed else p
-            elif ctl.phase == "done":
-                d["slew_progress"] = 1.0
-        elif self.mode == "dct" and ctl is not None:
-            d["mode_phase"] = ("converged" if ctl.converged else "servo") if self._dct_active \
-                else ("waiting for a frame" if self._dct_pending else "idle")
-            d["dct_iterations"] = int(ctl.iterations)
-            d["dct_converged"] = bool(ctl.converged)
-        return d
 
     def _link_status(self) -> LinkStatus:
         if self.link is None:

@@ -211,16 +211,16 @@ async def simulate(cfg: Config, *, faults=None, record_dir: str | None = None,
             R_ref = world.camera_rotation(t_exp, q_home)
             e = math.degrees(rotation_angle(R_ref.T @ R_wc))
             mt["ref_err"].append(e)
-            if mode == "dct" and c._dct_active:
+            if mode == "dct" and c.modes.dct_active:
                 mt["dct_err"].append(e)
-        if mode == "centre" and c.selector.acquired:
+        if mode == "centre" and c.modes.selector.acquired:
             if mt["X_target"] is None:
                 wMc = world.camera_pose(t_exp, q)
-                p = c.selector.last_point_norm
+                p = c.modes.selector.last_point_norm
                 d = np.array([[p[0], p[1], 1.0]]) @ wMc[:3, :3].T
                 mt["X_target"] = _ray_to_walls(wMc[:3, 3], d, world.scene.half_size_m)
                 mt["t_target"] = t_exp
-                mt["point_px"] = camera_c.project(c.mode_controller("centre").point.reshape(1, 2))[0]
+                mt["point_px"] = camera_c.project(c.modes.controller("centre").point.reshape(1, 2))[0]
             px, vis = world.project_points(mt["X_target"], t_exp, q)
             mt["centre_px"].append((t_exp, float(np.hypot(*(px[0] - mt["point_px"])))
                                     if vis[0] else math.nan))
@@ -229,14 +229,14 @@ async def simulate(cfg: Config, *, faults=None, record_dir: str | None = None,
             if st == "wait_lock" and c.state.value == "HOLD":
                 mt["stage"], mt["t_stage"] = "locked", t_exp
             elif st == "locked" and t_exp - mt["t_stage"] >= SLEW_SAVE_AFTER_LOCK_S:
-                c.save_view("start")
+                c.modes.save_view("start")
                 mt["R_goal"] = R_wc
                 c.move_joints(c.core.q_cmd + np.radians([slew_yaw_deg, 0.0, 0.0]))
                 mt["stage"] = "moving"
             elif st == "moving" and c.state.value == "IDLE":
                 mt["stage"], mt["t_stage"] = "moved", t_exp
             elif st == "moved" and t_exp - mt["t_stage"] >= SLEW_START_AFTER_MOVE_S:
-                c.goto_view("start")
+                c.modes.goto_view("start")
                 mt["stage"], mt["t_slew"] = "slewing", t_exp
             if mt["t_slew"] is not None:
                 mt["slew_t"].append(t_exp)
@@ -246,7 +246,7 @@ async def simulate(cfg: Config, *, faults=None, record_dir: str | None = None,
         t_exp = to_sim(frame.t_capture_s) - world.latency_s
         q = exposure_q(t_exp)
         R_wc = world.camera_rotation(t_exp, q)
-        if truth.R_ref is None and mode == "dct" and controller._dct_active:
+        if truth.R_ref is None and mode == "dct" and controller.modes.dct_active:
             truth.set_reference(world.camera_rotation(t_exp, q_home), t_exp)
         if truth.R_ref is None and controller.stats.locks > 0:
             truth.set_reference(R_wc, t_exp)
@@ -260,7 +260,7 @@ async def simulate(cfg: Config, *, faults=None, record_dir: str | None = None,
     camera_c = controller.camera_capture
     if mode == "dct" and initial_offset_deg:
         # the reference: the view at the reference pose (on the board: the frame on entering)
-        controller.dct_reference = world.render(0.0, q_home, index=0)
+        controller.modes.dct_reference = world.render(0.0, q_home, index=0)
     if not cfg.sim.realtime:
         source.hold_time = lambda: controller.link_arming
     _signals(asyncio.get_running_loop(), controller)
@@ -308,9 +308,9 @@ async def simulate(cfg: Config, *, faults=None, record_dir: str | None = None,
         report["final_error_deg"] = mt["ref_err"][-1] if mt["ref_err"] else None
     if mode == "dct":
         report.update(dct_report(mt["dct_err"], tolerance_deg=0.2))
-        report["dct_converged"] = bool(controller.mode_controller("dct").converged)
+        report["dct_converged"] = bool(controller.modes.controller("dct").converged)
     elif mode == "slew":
-        ctl = controller.mode_controller("slew")
+        ctl = controller.modes.controller("slew")
         if mt["t_slew"] is not None:
             report.update(slew_report(mt["slew_t"], mt["slew_R"], mt["R_goal"], mt["t_slew"],
                                       ctl.planned_time_s, tolerance_deg=0.1))

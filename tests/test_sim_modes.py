@@ -45,7 +45,7 @@ def test_slew_40deg_back_to_the_saved_view(capsys):
     assert abs(rep["slew_time_s"] - rep["planned_time_s"]) <= 0.1 * rep["planned_time_s"]
     assert rep["final_error_deg"] < 0.1
     assert rep["overshoot_deg"] < 1.0
-    ev = [e for _, e, _ in res.controller.mode_log]
+    ev = [e for _, e, _ in res.controller.modes.log]
     assert ev == ["save_view", "goto_view", "slew_done"]
     assert rep["final_state"] == "HOLD"       # relocked on the view reached
 
@@ -146,7 +146,7 @@ def test_mode_switches_keep_the_setpoint_continuous_and_view_commands_answer():
     assert ok["list_views5"].data == {"views": ["here"]}
     assert ok["list_views8"].data == {"views": []}
     assert "target: " in ok["select_target1"].message
-    ev = [e for _, e, _ in res.controller.mode_log]
+    ev = [e for _, e, _ in res.controller.modes.log]
     # set_mode centre takes the cluster, select_target the box
     assert ev[:5] == ["mode", "target", "target", "mode", "dct_start"] and "save_view" in ev
     # the setpoint never jumps at a switch (still base: the largest per-frame change of the

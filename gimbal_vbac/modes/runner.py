@@ -1,0 +1,404 @@
+"""The control modes inside the controller's state machine (docs/modes.md).
+
+:class:`ModeRunner` owns what the modes need between frames: which mode is on, the cached
+mode controllers, the centre target (:class:`TargetSelector`), the saved views, and whether
+a slew or DCT servoing is under way. The controller (:class:`gimbal_vbac.app.Controller`)
+keeps the state machine and asks the runner, frame by frame and command by command, whether
+a mode drives the setpoint. The runner works through a narrow :class:`ModeHost`: the
+controller's control core and tracker, its clock and its state.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from typing import Any, Callable, Optional, Protocol
+
+import numpy as np
+
+from ..camera_model import CameraModel
+from ..clock import Clock
+from ..config import Config
+from ..control import ControlCore, ControlOutput
+from ..frames import Frame
+from ..telemetry import CommandKind, CommandResult, State
+from ..vision import FeatureTracker, LockError, TrackResult
+from . import MODES, controller_for
+from .centre import CentreController, TargetError, TargetSelector
+from .dct import DctController
+from .slew import SlewController
+from .views import ViewError, ViewStore, make_view
+
+log = logging.getLogger(__name__)
+
+__all__ = ["ModeHost", "ModeRunner"]
+
+
+class ModeHost(Protocol):
+    """What the modes use of the controller."""
+
+    cfg: Config
+    core: ControlCore
+    tracker: FeatureTracker
+    clock: Clock
+    state: State
+
+    @property
+    def link_ready(self) -> bool:
+        """The servos take setpoints (link up, failsafe cleared, enabled)."""
+        ...
+
+    @property
+    def last_image(self) -> Optional[np.ndarray]:
+        """The latest capture frame (grey), None before the first."""
+        ...
+
+    def set_state(self, state: State, why: str) -> None: ...
+
+    def count_lock(self) -> None:
+        """A new tracker reference was taken (the run's lock count)."""
+        ...
+
+
+class ModeRunner:
+    """The active control mode and its lifecycle; see the module docstring.
+
+    camera: the calibration at the capture size (the mode controllers work on capture px).
+    ``log`` lists (time, event, detail) of the mode events, for the simulator's report.
+    ``dct_reference``: the image DCT servos to (the sim renders it at the reference pose);
+    None: the current frame on entering the mode.
+    """
+
+    def __init__(self, host: ModeHost, camera: CameraModel):
+        self.host = host
+        cfg = host.cfg
+        self.cfg = cfg
+        self.camera = camera
+        self.mode = cfg.control.mode
+        self._ctls: dict[str, Any] = {}
+        self.selector = TargetSelector(cfg, camera)
+        self.views = ViewStore(cfg.modes.views.directory)
+        self.view_names: tuple[str, ...] = ()
+        self.refresh_views()
+        self.slewing = False              # a goto_view is running (SlewController drives)
+        self.dct_active = False           # the DCT controller drives (state HOLD)
+        self.dct_pending = False          # take the next frame as the DCT reference
+        self.dct_reference: Optional[np.ndarray] = None
+        self.reason = ""                  # why the last slew failed, for telemetry
+        self.log: list[tuple[float, str, str]] = []
+
+    # ------------------------------------------------------------------ per frame
+
+    def controller(self, mode: Optional[str] = None):
+        """The (cached) controller of ``mode`` (default: the current one); None for hold."""
+        mode = self.mode if mode is None else mode
+        if mode == "hold":
+            return None
+        if mode not in self._ctls:
+            self._ctls[mode] = controller_for(self.cfg, self.camera, mode)
+        return self._ctls[mode]
+
+    def step(self, res: TrackResult, frame: Frame, dt: float,
+             hold_law: Callable[[TrackResult, Frame, float], ControlOutput]) -> ControlOutput:
+        """The setpoint of this frame: a slew or DCT in progress drives it; else the state
+        machine's ``hold_law`` (which runs its transitions), overridden by the centre law
+        while it holds a target."""
+        if self.host.state not in (State.FAULT, State.HOME):
+            if self.slewing:
+                return self._slew_step(res, frame, dt)
+            if self.mode == "dct":
+                out = self._dct_step(frame, dt)
+                if out is not None:
+                    return out
+        out = hold_law(res, frame, dt)
+        if self.centring and self.host.state is State.HOLD:
+            return self._centre_step(res, frame, dt)
+        return out
+
+    @property
+    def centring(self) -> bool:
+        """Centre mode with a target: the centre law, not the hold law, drives in HOLD."""
+        return self.mode == "centre" and self.selector.acquired
+
+    def _sync_core(self, out: ControlOutput) -> ControlOutput:
+        """A mode produced the setpoint: the core keeps it (continuity, servo model)."""
+        core = self.host.core
+        core.q_cmd = np.array(out.q_cmd_rad, float)
+        core.q_rate = np.array(out.q_rate_rad_s, float)
+        return out
+
+    def _event(self, event: str, detail: str = "") -> None:
+        self.log.append((self.host.clock.now(), event, detail))
+
+    def _centre_step(self, res: TrackResult, frame: Frame, dt: float) -> ControlOutput:
+        ctl: CentreController = self.controller("centre")
+        return self._sync_core(ctl.step(self.selector.locate(res, frame.image),
+                                        frame.t_capture_s, dt))
+
+    def _dct_step(self, frame: Frame, dt: float) -> Optional[ControlOutput]:
+        """DCT mode: enter from IDLE-on-request/ACQUIRE/RECOVER (no tracker lock needed)."""
+        host = self.host
+        ctl: DctController = self.controller("dct")
+        if not self.dct_active:
+            want = self.dct_pending or host.state in (State.ACQUIRE, State.RECOVER, State.HOLD)
+            if not want or not host.link_ready:
+                return None
+            ref = self.dct_reference if self.dct_reference is not None else frame.image
+            ctl.set_reference(ref)
+            ctl.reset(host.core.q_cmd, frame.t_capture_s)
+            self.dct_active, self.dct_pending = True, False
+            self._event("dct_start")
+            host.set_state(State.HOLD, "DCT servoing")
+            return host.core.hold()
+        if host.state is not State.HOLD:
+            host.set_state(State.HOLD, "DCT servoing")
+        return self._sync_core(ctl.step(frame.image, frame.t_capture_s, dt))
+
+    def _slew_step(self, res: TrackResult, frame: Frame, dt: float) -> ControlOutput:
+        host = self.host
+        ctl: SlewController = self.controller("slew")
+        t = frame.t_capture_s - self.cfg.control.feedforward.camera_latency_s
+        out = self._sync_core(ctl.step(res, t, dt, frame.image))
+        if ctl.relock_requested and ctl.phase != "track":
+            try:
+                host.tracker.relock() if host.tracker.locked else host.tracker.lock()
+            except LockError as exc:
+                log.debug("slew relock: %s", exc)
+        if ctl.done:
+            self.slewing = False
+            self._relock_or_idle(frame.t_capture_s, f"slew to {ctl.view.name!r} done"
+                                 + ("" if ctl.converged else f" ({ctl.reason})"))
+            self._event("slew_done", ctl.reason)
+        elif ctl.failed:
+            self.slewing = False
+            self.reason = ctl.reason
+            self._relock_or_idle(frame.t_capture_s, f"slew failed: {ctl.reason}")
+            self._event("slew_failed", ctl.reason)
+        return out
+
+    def _relock_or_idle(self, t: float, why: str) -> None:
+        """End of a slew: hold the view reached (a fresh tracker reference) or, without
+        enough features, hold the setpoint in IDLE."""
+        host = self.host
+        host.core.reset(host.core.q_cmd, t)
+        try:
+            host.tracker.relock() if host.tracker.locked else host.tracker.lock()
+        except LockError as exc:
+            host.set_state(State.IDLE, f"{why}; cannot lock: {exc}")
+            return
+        host.count_lock()
+        host.set_state(State.HOLD, why)
+
+    # ------------------------------------------------------------------ state machine hooks
+
+    def locked(self, res: Optional[TrackResult]) -> str:
+        """The tracker was just locked (ACQUIRE, or a hold command): centre mode takes its
+        target. Returns a note for the operator ('' when there is nothing to say)."""
+        if self.mode != "centre" or self.selector.acquired:
+            return ""
+        try:
+            self.acquire_target(res)
+        except TargetError as exc:
+            log.debug("centre target: %s", exc)
+            return f"no centre target ({exc})"
+        return ""
+
+    def fault(self, reason: str) -> None:
+        """The controller enters FAULT: a timed slew plan cannot survive the gap; the setpoint
+        goes back to the core where the slew left it."""
+        if not self.slewing:
+            return
+        ctl = self.controller("slew")
+        ctl.cancel(f"fault: {reason}")
+        self.reason = ctl.reason
+        self.slewing = False
+        self.host.core.reset(np.array(ctl.q_cmd, float), self.host.clock.now())
+        self._event("slew_failed", ctl.reason)
+
+    def resume(self) -> None:
+        """Back from FAULT: the active mode continues from the setpoint the link re-armed
+        with (its target / DCT reference are kept)."""
+        t = self.host.clock.now()
+        if self.dct_active:
+            self.controller("dct").reset(self.host.core.q_cmd, t)
+        if self.centring:
+            self.controller("centre").reset(self.host.core.q_cmd, t)
+
+    def hold_requested(self) -> Optional[CommandResult]:
+        """The operator asked to hold: in DCT mode that starts DCT servoing on the next
+        frame (the result); None: the state machine's hold applies."""
+        if self.mode != "dct":
+            return None
+        if self.dct_active:
+            return CommandResult(True, "already servoing (DCT)")
+        self.dct_pending = True
+        return CommandResult(True, "DCT: the next frame is the reference")
+
+    def stop(self, why: str) -> None:
+        """Release, re-acquire or home: whatever mode drives hands the setpoint back to the
+        core, where it is."""
+        core, t = self.host.core, self.host.clock.now()
+        if self.slewing:
+            self.controller("slew").cancel(why)
+            self.slewing = False
+        if self.dct_active or self.dct_pending:
+            core.reset(self.controller("dct").q_cmd, t)
+            self.dct_active = self.dct_pending = False
+        if self.centring:
+            core.reset(self.controller("centre").q_cmd, t)
+            self.selector.release()
+
+    # ------------------------------------------------------------------ commands
+
+    def acquire_target(self, res: Optional[TrackResult], rect=None) -> str:
+        """Make the features in ``rect`` (capture px; None: the cluster) the centre target."""
+        if res is None or res.n == 0:
+            raise TargetError("no tracked features yet")
+        self.selector.acquire(res, rect, self.host.last_image)
+        ctl: CentreController = self.controller("centre")
+        ctl.reset(self.host.core.q_cmd, self.host.clock.now())
+        self._event("target", "cluster" if rect is None else str(tuple(round(v, 1) for v in rect)))
+        return f"target: {self.selector.n_points} features"
+
+    def _leave(self, t: float) -> None:
+        """Hand the setpoint back to the hold law (continuous)."""
+        host = self.host
+        ctl = self.controller()
+        if ctl is not None:
+            host.core.reset(np.array(ctl.q_cmd, float), t)
+        if self.slewing:
+            self.controller("slew").cancel("mode changed")
+        if self.mode in ("dct", "centre") and host.tracker.locked:
+            try:              # the hold law holds the view reached, not an old reference
+                host.tracker.relock()
+            except LockError:
+                host.tracker.unlock()
+        self.slewing = self.dct_active = self.dct_pending = False
+        self.selector.release()
+
+    def set_mode(self, mode: str, last_result: Optional[TrackResult] = None) -> str:
+        """Switch to ``mode``; ``last_result``: the latest tracking (centre takes its target
+        from it). Returns the operator's message; ValueError for an unknown mode."""
+        if mode not in MODES:
+            raise ValueError(f"mode: expected one of {', '.join(MODES)}, got {mode!r}")
+        if mode == self.mode and not self.slewing:
+            return f"mode {mode}"
+        host = self.host
+        t = host.clock.now()
+        self._leave(t)
+        self.mode = mode
+        self.reason = ""
+        ctl = self.controller()
+        if ctl is not None:
+            ctl.reset(host.core.q_cmd, t)
+        self._event("mode", mode)
+        msg = f"mode {mode}"
+        if mode == "dct":
+            if host.state in (State.IDLE, State.ACQUIRE, State.HOLD, State.RECOVER):
+                self.dct_pending = True
+        elif mode == "centre" and host.state is State.HOLD:
+            try:
+                msg += "; " + self.acquire_target(last_result)
+            except TargetError as exc:
+                msg += f"; no target yet ({exc})"
+        if mode != "dct" and host.state is State.HOLD and not host.tracker.locked:
+            host.set_state(State.ACQUIRE, msg)     # leaving DCT: the hold law needs a lock
+        return msg
+
+    def refresh_views(self) -> None:
+        try:
+            self.view_names = tuple(self.views.names())
+        except ViewError as exc:
+            log.warning("%s", exc)
+            self.view_names = ()
+
+    def save_view(self, name: str):
+        image = self.host.last_image
+        if image is None:
+            raise ViewError("no frame yet")
+        view = make_view(name, self.host.core.q_cmd, image, self.camera, self.cfg.modes.views)
+        path = self.views.save(view)
+        self.refresh_views()
+        self._event("save_view", name)
+        return path
+
+    def goto_view(self, name: str) -> str:
+        view = self.views.load(name)          # ViewError: one line
+        if self.mode != "slew":
+            self.set_mode("slew")
+        ctl: SlewController = self.controller("slew")
+        t = self.host.clock.now() - self.cfg.control.feedforward.camera_latency_s
+        ctl.start(view, self.host.core.q_cmd, t)
+        self.slewing = True
+        self.reason = ""
+        self._event("goto_view", name)
+        return f"slewing to {name!r}"
+
+    def command(self, kind: CommandKind, args: dict,
+                last_result: Optional[TrackResult]) -> Optional[CommandResult]:
+        """The mode and view commands (set_mode, save/goto/list/delete_view); None for the
+        others. Errors come back as refused results naming the command."""
+        if kind is CommandKind.SET_MODE:
+            return CommandResult(True, self.set_mode(args["mode"], last_result))
+        if kind is CommandKind.SAVE_VIEW:
+            try:
+                path = self.save_view(args["name"])
+            except ViewError as exc:
+                return CommandResult(False, f"save_view: {exc}")
+            return CommandResult(True, f"view {args['name']!r} saved to {path}",
+                                 {"views": list(self.view_names)})
+        if kind is CommandKind.GOTO_VIEW:
+            try:
+                return CommandResult(True, self.goto_view(args["name"]))
+            except ViewError as exc:
+                return CommandResult(False, f"goto_view: {exc}")
+        if kind is CommandKind.LIST_VIEWS:
+            self.refresh_views()
+            names = list(self.view_names)
+            return CommandResult(True, f"{len(names)} views" + (": " + ", ".join(names) if names else ""),
+                                 {"views": names})
+        if kind is CommandKind.DELETE_VIEW:
+            try:
+                self.views.delete(args["name"])
+            except ViewError as exc:
+                return CommandResult(False, f"delete_view: {exc}")
+            self.refresh_views()
+            return CommandResult(True, f"view {args['name']!r} deleted",
+                                 {"views": list(self.view_names)})
+        return None
+
+    # ------------------------------------------------------------------ telemetry
+
+    def telemetry(self, now: float, capture_size: tuple[int, int],
+                  to_processing: Callable[[np.ndarray], np.ndarray]) -> dict:
+        """The mode's fields of a Telemetry snapshot (``to_processing``: capture px ->
+        processing px, for the target box the UI draws)."""
+        d: dict[str, Any] = dict(mode=self.mode, mode_reason=self.reason,
+                                 capture_size=capture_size, views=self.view_names)
+        ctl = self._ctls.get(self.mode)
+        if self.mode == "centre" and ctl is not None:
+            d["mode_phase"] = ctl.phase if self.selector.acquired else "no target"
+            box = self.selector.region_px()
+            if box is not None:
+                a = to_processing(np.array([box[:2], box[2:]], float))
+                d["target_box"] = tuple(float(v) for v in a.reshape(-1))
+        elif self.mode == "slew" and ctl is not None:
+            d["mode_phase"] = ctl.phase
+            d["mode_reason"] = ctl.reason or self.reason
+            d["slew_planned_s"] = ctl.planned_time_s if ctl.planned_time_s > 0 else math.nan
+            t = now - self.cfg.control.feedforward.camera_latency_s
+            if ctl.phase == "point" and ctl._joint is not None:
+                d["slew_progress"] = 0.5 * min(1.0, max(0.0, (t - ctl._joint.t0_s) / ctl._joint.duration_s))
+            elif ctl.phase == "match":
+                d["slew_progress"] = 0.5 if ctl._pointed else 0.0
+            elif ctl.phase == "track" and ctl.plan is not None:
+                p = float(ctl.plan.progress(t)[0])
+                d["slew_progress"] = (0.5 + 0.5 * p) if ctl._pointed else p
+            elif ctl.phase == "done":
+                d["slew_progress"] = 1.0
+        elif self.mode == "dct" and ctl is not None:
+            d["mode_phase"] = ("converged" if ctl.converged else "servo") if self.dct_active \
+                else ("waiting for a frame" if self.dct_pending else "idle")
+            d["dct_iterations"] = int(ctl.iterations)
+            d["dct_converged"] = bool(ctl.converged)
+        return d
