@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 
 
 def number(text: str, *, what: str = "a number", positive: bool = False) -> float:
@@ -44,3 +45,15 @@ def positive_int(text: str) -> int:
     if n <= 0:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
     return n
+
+
+def load_config_or_exit(path: str):
+    """load_config for a command-line tool: on a bad file, its error lines on stderr and
+    exit status 2 (as ``gimbal-vbac config check``), not a traceback."""
+    from .config import ConfigError, load_config
+    try:
+        return load_config(path)
+    except ConfigError as exc:
+        for line in exc.errors:
+            print(line, file=sys.stderr)
+        raise SystemExit(2) from None

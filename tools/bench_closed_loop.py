@@ -40,6 +40,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from gimbal_vbac.cliargs import load_config_or_exit, positive_float, positive_int  # noqa: E402
 from gimbal_vbac.config import SIM_CONFIG  # noqa: E402
 
 SCENARIOS = ("still", "steps", "sine", "handheld")
@@ -145,15 +146,16 @@ def _run_mode(job) -> dict:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--config", default=str(SIM_CONFIG), help="sim config (latency model, gains)")
-    ap.add_argument("--duration", type=float, default=30.0, help="simulated seconds per run")
+    ap.add_argument("--duration", type=positive_float, default=30.0, help="simulated seconds per run")
     ap.add_argument("--seed", type=int, default=1, help="seed of the motion and sensor noise")
-    ap.add_argument("--workers", type=int, default=2, help="worker processes")
-    ap.add_argument("--processing-ms", type=float, default=None,
+    ap.add_argument("--workers", type=positive_int, default=2, help="worker processes")
+    ap.add_argument("--processing-ms", type=positive_float, default=None,
                     help="sim.processing_ms (default: measured by a calibration run)")
     ap.add_argument("--plot", metavar="FILE.png", help="plot the error traces (matplotlib)")
     ap.add_argument("--no-modes", action="store_true",
                     help="skip the control-mode runs (slew, dct, centre)")
     args = ap.parse_args(argv)
+    load_config_or_exit(args.config)          # a bad file: its errors, not one per worker
     if args.plot:
         try:
             import matplotlib  # noqa: F401

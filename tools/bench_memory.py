@@ -31,7 +31,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from gimbal_vbac import runner  # noqa: E402
-from gimbal_vbac.config import SIM_CONFIG, load_config  # noqa: E402
+from gimbal_vbac.cliargs import load_config_or_exit, positive_float  # noqa: E402
+from gimbal_vbac.config import SIM_CONFIG  # noqa: E402
 from gimbal_vbac.recorder import Recorder  # noqa: E402
 from gimbal_vbac.sim import metrics  # noqa: E402
 
@@ -101,15 +102,15 @@ class SamplingRecorder(Recorder):
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--config", default=str(SIM_CONFIG))
-    ap.add_argument("--duration", type=float, default=600.0, help="simulated seconds")
+    ap.add_argument("--duration", type=positive_float, default=600.0, help="simulated seconds")
     ap.add_argument("--motion", default="handheld")
     ap.add_argument("--seed", type=int, default=1)
-    ap.add_argument("--every", type=float, default=30.0, help="sample period, simulated s")
+    ap.add_argument("--every", type=positive_float, default=30.0, help="sample period, simulated s")
     ap.add_argument("--keep-truth-log", action="store_true",
                     help="keep the simulator's growing ground-truth log (see above)")
     args = ap.parse_args(argv)
 
-    cfg = runner.sim_config(load_config(args.config), duration_s=args.duration,
+    cfg = runner.sim_config(load_config_or_exit(args.config), duration_s=args.duration,
                             motion=args.motion, seed=args.seed)
     SamplingRecorder.fps = cfg.camera.fps
     SamplingRecorder.every_frames = max(1, int(round(args.every * cfg.camera.fps)))

@@ -36,7 +36,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from gimbal_vbac.camera_model import CameraModel, load_calibration  # noqa: E402
-from gimbal_vbac.config import DEFAULT_CONFIG, load_config, replace_in  # noqa: E402
+from gimbal_vbac.cliargs import load_config_or_exit, positive_int  # noqa: E402
+from gimbal_vbac.config import DEFAULT_CONFIG, replace_in  # noqa: E402
 from gimbal_vbac.frames import Frame  # noqa: E402
 from gimbal_vbac.vision import FeatureTracker  # noqa: E402
 
@@ -134,13 +135,16 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--config", default=str(DEFAULT_CONFIG), help="config file (calibration, "
                     "processing size, detector and tracker settings)")
-    ap.add_argument("--frames", type=int, default=300, help="frames to time")
-    ap.add_argument("--points", type=int, default=100, help="features (detector.max_corners)")
+    ap.add_argument("--frames", type=positive_int, default=300, help="frames to time")
+    ap.add_argument("--points", type=positive_int, default=100, help="features (detector.max_corners)")
     ap.add_argument("--seed", type=int, default=1, help="texture seed")
     args = ap.parse_args(argv)
 
     cv2.setNumThreads(1)
-    cfg = load_config(args.config)
+    cfg = load_config_or_exit(args.config)
+    if args.points < cfg.detector.min_acquire:
+        ap.error(f"--points: expected at least detector.min_acquire = "
+                 f"{cfg.detector.min_acquire}, got {args.points}")
     cfg = replace_in(cfg, "detector.max_corners", args.points)
     calib = load_calibration(cfg.calibration.file)
     capture = calib.scaled_to(cfg.camera.width, cfg.camera.height)

@@ -59,11 +59,12 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from bench_pipeline import ThesisBaseline, render_sequence  # noqa: E402
+from bench_pipeline import ThesisBaseline, render_sequence, stats  # noqa: E402
 
 from gimbal_vbac import protocol as P  # noqa: E402
 from gimbal_vbac.camera_model import load_calibration  # noqa: E402
-from gimbal_vbac.config import SIM_CONFIG, load_config, replace_in  # noqa: E402
+from gimbal_vbac.cliargs import load_config_or_exit, positive_int  # noqa: E402
+from gimbal_vbac.config import SIM_CONFIG, replace_in  # noqa: E402
 from gimbal_vbac.control import ControlCore  # noqa: E402
 from gimbal_vbac.frames import Frame  # noqa: E402
 from gimbal_vbac.ibvs import (AdaptiveGain, feature_jacobian, integrate_setpoint,  # noqa: E402
@@ -214,11 +215,6 @@ class ThesisControl:
         pass
 
 
-def stats(ms) -> tuple[float, float]:
-    a = np.asarray(ms, float)
-    return float(np.median(a)), float(np.percentile(a, 95))
-
-
 async def bench(args, cfg, calib, frames) -> dict:
     loop = asyncio.get_running_loop()
     ex = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="grab")
@@ -330,14 +326,18 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--config", default=str(SIM_CONFIG), help="config (calibration, sizes, "
                     "tracker, control law and gains); default the sim config")
-    ap.add_argument("--frames", type=int, default=400, help="frames to time")
-    ap.add_argument("--points", type=int, default=100, help="features (detector.max_corners)")
+    ap.add_argument("--frames", type=positive_int, default=400, help="frames to time")
+    ap.add_argument("--points", type=positive_int, default=100, help="features (detector.max_corners)")
     ap.add_argument("--seed", type=int, default=1, help="texture seed")
     ap.add_argument("--profile", metavar="FILE", help="also cProfile ours and write FILE")
     args = ap.parse_args(argv)
 
     cv2.setNumThreads(1)
-    cfg = replace_in(load_config(args.config), "detector.max_corners", args.points)
+    cfg = load_config_or_exit(args.config)
+    if args.points < cfg.detector.min_acquire:
+        ap.error(f"--points: expected at least detector.min_acquire = "
+                 f"{cfg.detector.min_acquire}, got {args.points}")
+    cfg = replace_in(cfg, "detector.max_corners", args.points)
     cfg = replace_in(cfg, "control.law", "feedforward")
     calib = load_calibration(cfg.calibration.file)
     capture = calib.scaled_to(cfg.camera.width, cfg.camera.height)

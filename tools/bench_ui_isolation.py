@@ -29,7 +29,8 @@ import threading
 
 import numpy as np
 
-from gimbal_vbac.config import SIM_CONFIG, load_config, replace_in
+from gimbal_vbac.cliargs import load_config_or_exit, positive_float
+from gimbal_vbac.config import SIM_CONFIG, replace_in
 from gimbal_vbac.control_socket import ControlClient, ControlServer
 from gimbal_vbac.runner import sim_config, simulate
 
@@ -96,11 +97,11 @@ def measure(cfg, config_path, mode):
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--duration", type=float, default=20.0)
+    ap.add_argument("--duration", type=positive_float, default=20.0)
     ap.add_argument("--motion", default="handheld")
     ap.add_argument("--config", default=str(SIM_CONFIG))
     args = ap.parse_args(argv)
-    base = sim_config(load_config(args.config), duration_s=args.duration, motion=args.motion,
+    base = sim_config(load_config_or_exit(args.config), duration_s=args.duration, motion=args.motion,
                       realtime=True)
     rows = [measure(base, args.config, m) for m in ("none", "socket", "tui")]
     print(f"{'mode':8s} {'loop Hz':>8s} {'dropped':>8s} {'lat mean':>9s} {'lat p95':>8s} "

@@ -1,0 +1,42 @@
+"""The benchmark tools refuse bad flags and config files with one line and exit status 2."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@pytest.mark.parametrize("tool, args, expected", [
+    ("bench_step.py", ["--frames", "0"], "argument --frames: expected a positive integer, got '0'"),
+    ("bench_step.py", ["--points", "3"],
+     "--points: expected at least detector.min_acquire = 8, got 3"),
+    ("bench_pipeline.py", ["--frames", "x"],
+     "argument --frames: expected a positive integer, got 'x'"),
+    ("bench_closed_loop.py", ["--duration", "-2"],
+     "argument --duration: expected a number > 0, got '-2'"),
+    ("bench_memory.py", ["--every", "inf"], "argument --every: expected a number > 0, got 'inf'"),
+    ("bench_ui_isolation.py", ["--duration", "0"],
+     "argument --duration: expected a number > 0, got '0'"),
+])
+def test_bad_flags(tool, args, expected):
+    p = subprocess.run([sys.executable, str(ROOT / "tools" / tool), *args],
+                       capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2
+    assert expected in p.stderr and len(p.stderr.strip().splitlines()[-1]) < 200
+
+
+@pytest.mark.parametrize("tool", ["bench_step.py", "bench_pipeline.py", "bench_closed_loop.py",
+                                  "bench_memory.py", "bench_ui_isolation.py"])
+def test_bad_config_file(tmp_path, tool):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("tracker:\n  pyramid_level: 2\n")
+    p = subprocess.run([sys.executable, str(ROOT / "tools" / tool), "--config", str(bad)],
+                       capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2 and "Traceback" not in p.stderr
+    assert f"{bad}: tracker.pyramid_level: unknown key" in p.stderr
+    assert "did you mean 'pyramid_levels'" in p.stderr
