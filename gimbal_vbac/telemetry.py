@@ -176,7 +176,8 @@ class CommandKind(str, enum.Enum):
     DISABLE = "disable"        # servo pulses off (limp)
     SET_GAINS = "set_gains"    # args: lambda0, lambda_inf, slope (1/s)
     SAVE_VIEW = "save_view"    # args: name (saved views, modes.views.directory)
-    GOTO_VIEW = "goto_view"    # args: name: slew to a saved view (switches to the slew mode)
+    GOTO_VIEW = "goto_view"    # args: name: slew to a saved view (switches to the slew mode;
+    #                            in the dct mode: a joint move, then DCT to the view's image)
     LIST_VIEWS = "list_views"  # result data: {"views": [names]}
     DELETE_VIEW = "delete_view"  # args: name
     SET_MODE = "set_mode"      # args: mode (hold | centre | slew | dct)

@@ -43,6 +43,24 @@ def test_zigzag_is_jpeg_order():
         zigzag_indices(4, 4, 17)
 
 
+def test_a_reduced_copy_of_a_frame_gives_the_same_features(world, reference):
+    """A saved view stores the frame at 320x240 (pyrDown); its DCT features are those of the
+    640x480 frame up to less than half the change a 0.1 deg rotation makes (the low-res
+    image averages the same field of view; the pixel grids differ by a fraction of a
+    low-res pixel). Another aspect ratio, or a larger image, is refused."""
+    ctl = DctController(CFG, CAM)
+    f_full = ctl.feat.features(ctl.feat.low_res(reference)).copy()
+    half = cv2.pyrDown(reference)
+    f_half = ctl.feat.features(ctl.feat.low_res(half)).copy()
+    q = Q_HOME + np.radians([0.1, 0.0, 0.0])
+    world_shift = ctl.feat.features(ctl.feat.low_res(world.render(0.0, q, index=0))).copy()
+    assert np.linalg.norm(f_half - f_full) < 0.5 * np.linalg.norm(world_shift - f_full)
+    for shape in ((240, 400), (960, 1280)):
+        with pytest.raises(ValueError, match="expected 640x480 or a reduced copy of the same "
+                                             "aspect ratio"):
+            ctl.feat.low_res(np.zeros(shape, np.uint8))
+
+
 def test_features_are_cv2_dct_and_the_basis_is_orthonormal():
     rng = np.random.default_rng(1)
     img = rng.uniform(0, 255, (48, 64)).astype(np.float32)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 
@@ -10,6 +12,7 @@ from gimbal_vbac.clock import VirtualClock
 from gimbal_vbac.config import SIM_CONFIG, load_config, replace_in
 from gimbal_vbac.control import ControlCore
 from gimbal_vbac.modes.runner import ModeRunner
+from gimbal_vbac.modes.views import make_view
 from gimbal_vbac.telemetry import CommandKind, State
 from gimbal_vbac.vision import FeatureTracker
 
@@ -34,6 +37,10 @@ class Host:
 
     def count_lock(self):
         self.locks += 1
+
+    def move_joints(self, q_rad):
+        self.moved_to = np.array(q_rad, float)
+        self.set_state(State.HOME, "moving")
 
 
 @pytest.fixture
@@ -74,3 +81,31 @@ def test_view_commands_and_telemetry(runner):
     assert modes.command(CommandKind.HOLD, {}, None) is None            # not a mode command
     t = modes.telemetry(0.0, (640, 480), lambda p: p / 2)
     assert t["mode"] == "hold" and t["views"] == () and t["capture_size"] == (640, 480)
+
+
+def test_goto_view_in_dct_mode_points_the_joints_then_servos_to_the_view_image(runner):
+    """On a scene without corners the slew cannot match a view; in DCT mode goto_view moves
+    the joints to where the view was saved and makes its image the next DCT reference (used
+    once: a later hold takes the frame again)."""
+    modes, host = runner
+    rng = np.random.default_rng(3)
+    frame = rng.integers(0, 255, (480, 640), dtype=np.uint8)
+    q_view = host.core.home_rad + np.radians([12.0, -4.0, 0.0])
+    modes.views.save(make_view("far", q_view, frame, modes.camera, modes.cfg.modes.views))
+    modes.set_mode("dct")
+    msg = modes.goto_view("far")
+    assert msg == "DCT to 'far': pointing the joints, then servoing to its image"
+    np.testing.assert_allclose(host.moved_to, q_view)
+    assert host.state is State.HOME and modes.dct_pending and not modes.dct_active
+    assert [e for _, e, _ in modes.log][-1] == "goto_view"
+    # the move is done (the host's state machine says IDLE): the next frame starts DCT on
+    # the view's stored image, not on that frame
+    host.state = State.IDLE
+    ctl = modes.controller("dct")
+    other = np.zeros((480, 640), np.uint8)
+    modes._dct_step(SimpleNamespace(image=other, t_capture_s=1.0), 1 / 45)
+    assert modes.dct_active and host.state is State.HOLD
+    f_view = ctl.feat.features(ctl.feat.low_res(modes.views.load("far").image))
+    np.testing.assert_allclose(ctl.f_star, f_view)
+    assert np.abs(ctl.f_star - ctl.feat.features(ctl.feat.low_res(other))).max() > 1.0
+    assert modes._view_reference is None                 # used once

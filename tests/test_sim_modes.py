@@ -155,3 +155,41 @@ def test_mode_switches_keep_the_setpoint_continuous_and_view_commands_answer():
     dq = np.abs(np.diff(rec["q_cmd_deg"], axis=0)).max(1)
     assert dq.max() < 0.2, dq.max()
     assert res.report["final_state"] == "HOLD" and res.report["mode"] == "hold"
+
+
+def test_dct_goes_to_a_saved_view_on_a_low_texture_scene(scene_png, capsys):
+    """goto_view in DCT mode, where the slew's ORB match has nothing to match: the joints
+    move to where the view was saved, then DCT servos to its stored image. The view's
+    joints are recorded 3 deg off the pose its image shows (as if the base had turned since
+    it was saved), so the last degrees are DCT's work. The gimbal starts 8 deg off."""
+    from gimbal_vbac.modes.views import make_view
+    from gimbal_vbac.runner import make_world
+    from gimbal_vbac.telemetry import Command, CommandKind as K
+    cfg = sim_config(CFG, duration_s=4.0, motion="still", seed=1, mode="hold", scene=scene_png)
+    world = make_world(cfg)
+    q_home = np.radians(cfg.kinematics.home_deg)
+    image = world.render(0.0, q_home, index=0)
+    results = []
+
+    def serve(controller):
+        modes = controller.modes
+        view = make_view("home", q_home + np.radians([3.0, 0.0, 0.0]), image, modes.camera,
+                         cfg.modes.views)
+        modes.views.save(view)
+        return _script([(0.5, Command(K.SET_MODE, {"mode": "dct"})),
+                        (1.0, Command(K.GOTO_VIEW, {"name": "home"}))], results)(controller)
+
+    res = asyncio.run(simulate(cfg, server=serve, initial_offset_deg=8.0))
+    rep = res.report
+    with capsys.disabled():
+        print(f"\n  sim dct goto_view: final_error_deg {rep['final_error_deg']:.4f} (from 8 deg, "
+              f"view joints 3 deg off), final state {rep['final_state']}")
+    assert [r[2].ok for r in results] == [True, True], results
+    assert "pointing the joints" in results[1][2].message
+    ev = [e for _, e, _ in res.controller.modes.log]
+    assert ev[-2:] == ["goto_view", "dct_start"], ev
+    assert rep["final_state"] == "HOLD" and rep["final_error_deg"] < 0.2
+    # DCT, not the joint move, got it there: the joints end at home, not at the view's 3 deg
+    dq = np.degrees(res.controller.core.q_cmd - q_home)
+    assert np.abs(dq).max() < 0.2, dq
+    assert res.controller.modes.controller("dct").converged

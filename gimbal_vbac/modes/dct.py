@@ -127,11 +127,15 @@ class DctFeatures:
         self._LI = np.empty((w * h, 6))
 
     def low_res(self, image: np.ndarray) -> np.ndarray:
-        """The frame (uint8 or float, camera.size) reduced to the low-resolution float32 image
-        (a buffer reused by the next call)."""
-        if (image.shape[1], image.shape[0]) != self.camera.size:
-            raise ValueError(f"image: expected {self.camera.width}x{self.camera.height}, got "
-                             f"{image.shape[1]}x{image.shape[0]}")
+        """The frame (uint8 or float) reduced to the low-resolution float32 image (a buffer
+        reused by the next call). camera.size, or a reduced copy of such a frame with the
+        same aspect ratio (a saved view's stored image): INTER_AREA averages the same field
+        of view either way (their pixel grids differ by a fraction of a low-res pixel)."""
+        w, h = image.shape[1], image.shape[0]
+        cw, ch = self.camera.size
+        if (w, h) != (cw, ch) and not (w <= cw and abs(w * ch - h * cw) <= 0.01 * w * ch):
+            raise ValueError(f"image: expected {cw}x{ch} or a reduced copy of the same aspect "
+                             f"ratio, got {w}x{h}")
         small = cv2.resize(image, (self.width, self.height), interpolation=cv2.INTER_AREA)
         np.copyto(self._low, small, casting="unsafe")
         return self._low

@@ -55,6 +55,10 @@ class ModeHost(Protocol):
 
     def set_state(self, state: State, why: str) -> None: ...
 
+    def move_joints(self, q_rad: np.ndarray) -> None:
+        """A host-side joint move to q_rad (state HOME), then IDLE."""
+        ...
+
     def count_lock(self) -> None:
         """A new tracker reference was taken (the run's lock count)."""
         ...
@@ -84,6 +88,7 @@ class ModeRunner:
         self.dct_active = False           # the DCT controller drives (state HOLD)
         self.dct_pending = False          # take the next frame as the DCT reference
         self.dct_reference: Optional[np.ndarray] = None
+        self._view_reference: Optional[np.ndarray] = None   # a goto_view's image, used once
         self.reason = ""                  # why the last slew failed, for telemetry
         self.log: list[tuple[float, str, str]] = []
 
@@ -143,7 +148,10 @@ class ModeRunner:
             want = self.dct_pending or host.state in (State.ACQUIRE, State.RECOVER, State.HOLD)
             if not want or not host.link_ready:
                 return None
-            ref = self.dct_reference if self.dct_reference is not None else frame.image
+            ref = self._view_reference
+            if ref is None:
+                ref = self.dct_reference if self.dct_reference is not None else frame.image
+            self._view_reference = None
             ctl.set_reference(ref)
             ctl.reset(host.core.q_cmd, frame.t_capture_s)
             self.dct_active, self.dct_pending = True, False
@@ -244,6 +252,7 @@ class ModeRunner:
         if self.dct_active or self.dct_pending:
             core.reset(self.controller("dct").q_cmd, t)
             self.dct_active = self.dct_pending = False
+            self._view_reference = None
         if self.centring:
             core.reset(self.controller("centre").q_cmd, t)
             self.selector.release()
@@ -274,6 +283,7 @@ class ModeRunner:
             except LockError:
                 host.tracker.unlock()
         self.slewing = self.dct_active = self.dct_pending = False
+        self._view_reference = None
         self.selector.release()
 
     def set_mode(self, mode: str, last_result: Optional[TrackResult] = None) -> str:
@@ -323,7 +333,16 @@ class ModeRunner:
         return path
 
     def goto_view(self, name: str) -> str:
+        """Go to a saved view: in DCT mode by a joint move to where it was saved and DCT
+        servoing to its image (for scenes without corners, where the slew's ORB match
+        fails); in any other mode by the slew mode's planned geodesic."""
         view = self.views.load(name)          # ViewError: one line
+        if self.mode == "dct":
+            self._view_reference = view.image
+            self.dct_active, self.dct_pending = False, True
+            self.host.move_joints(view.q_rad)
+            self._event("goto_view", name)
+            return f"DCT to {name!r}: pointing the joints, then servoing to its image"
         if self.mode != "slew":
             self.set_mode("slew")
         ctl: SlewController = self.controller("slew")
