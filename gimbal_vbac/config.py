@@ -275,9 +275,10 @@ class ControlConfig:
 class CentreConfig:
     """Target centring: PI law on the target centroid, on pan and tilt (docs/modes.md)."""
 
-    gain: float = opt(6.0, "Proportional gain lambda on the centroid error (eq. 13 of the "
-                           "pan/tilt paper).", unit="1/s", gt=0, le=1000)
-    integral_gain: float = opt(9.0, "Gain mu on the time integral of the centroid error; it "
+    gain: float = opt(20.0, "Proportional gain lambda on the centroid error (eq. 13 of the "
+                            "pan/tilt paper; docs/modes.md: 30 starts to ring, 40 is "
+                            "unstable with the sim's latency).", unit="1/s", gt=0, le=1000)
+    integral_gain: float = opt(40.0, "Gain mu on the time integral of the centroid error; it "
                                     "removes the lag w/lambda behind a base turning at rate w. "
                                     "0 = proportional only.", unit="1/s^2", ge=0, le=10000)
     integral_limit: float = opt(1.0, "Largest magnitude of the integral term mu * int(e) dt, an "
