@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gimbal_vbac.config import SIM_CONFIG, load_config, replace_in
+from gimbal_vbac.config import SIM_CONFIG, load_config
 from gimbal_vbac.runner import simulate, sim_config
 from gimbal_vbac.sim.harness import FaultPlan
 from gimbal_vbac.sim.motion import make_profile
@@ -29,11 +29,11 @@ def run(motion, duration, faults=None, **kw):
 
 
 def test_still_holds_within_005_deg():
-    # Pinned to an ideal servo (no deadband): with the default sim.servo_deadband_us = 0.5 us
-    # the controller hunts around the deadband (1 us = 0.1 deg steps), see
-    # gimbal_vbac/sim/servos.py. Open item for the control law.
+    # With the sim's default 0.5 us servo deadband: the feed-forward law's setpoint
+    # hysteresis at rest keeps it from hunting around the deadband.
     cfg = sim_config(load_config(SIM_CONFIG), duration_s=3.0, motion="still")
-    r = asyncio.run(simulate(replace_in(cfg, "sim.servo_deadband_us", 0.0)))
+    assert cfg.sim.servo_deadband_us == 0.5
+    r = asyncio.run(simulate(cfg))
     after = r.error_deg[r.t_s > 2.0]
     assert after.size > 30 and after.max() < 0.05
     assert r.report["faults"] == 0 and r.report["final_state"] == "HOLD"
