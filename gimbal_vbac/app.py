@@ -203,9 +203,6 @@ class Controller:
     def last_image(self) -> Optional[np.ndarray]:
         return self._last_image
 
-    def set_state(self, state: State, why: str) -> None:
-        self._set_state(state, why)
-
     def count_lock(self) -> None:
         self.stats.locks += 1
 
@@ -222,7 +219,7 @@ class Controller:
             if self.link is not None:
                 self._link_task = asyncio.get_running_loop().create_task(self._keep_link(),
                                                                          name="link-setup")
-            self._set_state(State.ACQUIRE if self.cfg.control.auto_lock else State.IDLE, "started")
+            self.set_state(State.ACQUIRE if self.cfg.control.auto_lock else State.IDLE, "started")
             if self.notifier is not None and self.link is None:
                 self.notifier.ready("vision only")
             while not self._stop.is_set():
@@ -329,7 +326,7 @@ class Controller:
                 State.ACQUIRE if self.state is not State.IDLE else State.IDLE)
             self.modes.fault(reason)
             self.stats.faults += 1
-            self._set_state(State.FAULT, reason)
+            self.set_state(State.FAULT, reason)
         self._fault_reason = reason
 
     def _sync_firmware_clock(self) -> None:
@@ -361,7 +358,7 @@ class Controller:
                                                                          name="link-resume")
         self._link_was_up = self.link.connected and self._link_ready
         if self.state is State.FAULT and self._camera_ok and (up or self.link is None):
-            self._set_state(self._resume_state, "resumed")
+            self.set_state(self._resume_state, "resumed")
             self.modes.resume()
 
     async def _keep_link(self) -> None:
@@ -499,7 +496,7 @@ class Controller:
         --slew-yaw-deg points the gimbal away with it)."""
         self.tracker.unlock()
         self._move_to = np.clip(np.asarray(q_rad, float), self.core.lower_rad, self.core.upper_rad)
-        self._set_state(State.HOME, "moving")
+        self.set_state(State.HOME, "moving")
 
     def _hold_state_step(self, res: TrackResult, frame: Frame, dt: float) -> ControlOutput:
         s = self.state
@@ -515,14 +512,14 @@ class Controller:
                 else:
                     self.stats.locks += 1
                     self.core.reset(self.core.q_cmd, frame.t_capture_s)
-                    self._set_state(State.HOLD, f"locked on {res.n} features")
+                    self.set_state(State.HOLD, f"locked on {res.n} features")
                     self.modes.locked(res)
             return self.core.hold()
         if s is State.HOLD:
             if self.modes.centring:
                 return self.core.hold()       # the centre law drives (its own lost/search)
             if res.lost or not res.locked:
-                self._set_state(State.RECOVER, f"only {res.n_inliers} features")
+                self.set_state(State.RECOVER, f"only {res.n_inliers} features")
                 return self.core.hold()
             return self.core.step(res.xy_norm, res.xy_desired_norm, frame.t_capture_s,
                                   self.clock.now(), dt)
@@ -530,7 +527,7 @@ class Controller:
             if res.locked and not res.lost:
                 self.stats.reacquisitions += 1
                 self.core.reset(self.core.q_cmd, frame.t_capture_s)
-                self._set_state(State.HOLD, f"re-locked on {res.n} features")
+                self.set_state(State.HOLD, f"re-locked on {res.n} features")
                 return self.core.step(res.xy_norm, res.xy_desired_norm, frame.t_capture_s,
                                       self.clock.now(), dt)
             return self.core.hold()
@@ -542,9 +539,9 @@ class Controller:
             if np.max(np.abs(goal - self.core.q_cmd)) < HOME_DONE_RAD:
                 if self._move_to is not None:
                     self._move_to = None
-                    self._set_state(State.IDLE, "move done")
+                    self.set_state(State.IDLE, "move done")
                 else:
-                    self._set_state(State.ACQUIRE if self.cfg.control.auto_lock else State.IDLE,
+                    self.set_state(State.ACQUIRE if self.cfg.control.auto_lock else State.IDLE,
                                     "home reached")
             return self.core.hold()
         return self.core.hold()       # IDLE, FAULT
@@ -600,25 +597,25 @@ class Controller:
             try:
                 self.tracker.lock()
             except LockError as exc:
-                self._set_state(State.ACQUIRE, "hold requested")
+                self.set_state(State.ACQUIRE, "hold requested")
                 return CommandResult(True, f"acquiring: {exc}")
             self.stats.locks += 1
             self.core.reset(self.core.q_cmd, self.clock.now())
-            self._set_state(State.HOLD, "hold")
+            self.set_state(State.HOLD, "hold")
             note = self.modes.locked(self._last_result)
             return CommandResult(True, f"holding; {note}" if note else "holding")
         if k is CommandKind.RELEASE:
             self.tracker.unlock()
-            self._set_state(State.IDLE, "released")
+            self.set_state(State.IDLE, "released")
             return CommandResult(True, "released")
         if k is CommandKind.REACQUIRE:
             self.tracker.unlock()
-            self._set_state(State.ACQUIRE, "re-acquire")
+            self.set_state(State.ACQUIRE, "re-acquire")
             return CommandResult(True, "acquiring")
         if k is CommandKind.HOME:
             self._move_to = None
             self.tracker.unlock()
-            self._set_state(State.HOME, "homing")
+            self.set_state(State.HOME, "homing")
             return CommandResult(True, "homing")
         if k is CommandKind.SELECT_TARGET:
             if self.modes.mode != "centre":
@@ -637,7 +634,7 @@ class Controller:
                     except LockError:
                         pass          # centring works on the floating tracker's ids too
                 self.core.reset(self.core.q_cmd, self.clock.now())
-                self._set_state(State.HOLD, msg)
+                self.set_state(State.HOLD, msg)
             return CommandResult(True, msg)
         res = self.modes.command(k, cmd.args, self._last_result)
         if res is not None:
@@ -646,7 +643,9 @@ class Controller:
 
     # ------------------------------------------------------------------ telemetry
 
-    def _set_state(self, state: State, why: str) -> None:
+    def set_state(self, state: State, why: str) -> None:
+        """Enter ``state`` (logged with the reason, kept in state_log); ``why`` becomes the
+        operator message either way."""
         if state is not self.state:
             log.info("%s -> %s (%s)", self.state.value, state.value, why)
             self.state = state
