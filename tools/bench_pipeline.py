@@ -193,7 +193,10 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\nOpenCV {cv2.__version__}, threads {cv2.getNumThreads()}, {len(ours_ms)} frames "
           f"{capture.width}x{capture.height}, processing {cfg.processing.width}x"
           f"{cfg.processing.height}, LK window {cfg.tracker.window_px}, "
-          f"{cfg.tracker.pyramid_levels} levels, refine patch {cfg.tracker.refine_patch_px}")
+          + (f"pyramid levels above the base: {cfg.tracker.predicted_levels} in the predicted "
+             f"pass, {cfg.tracker.pyramid_levels} in a re-search" if cfg.tracker.predict else
+             f"{cfg.tracker.pyramid_levels} pyramid levels")
+          + f", refine patch {cfg.tracker.refine_patch_px}")
     print(f"{'stage':<28}{'median ms':>10}{'p95 ms':>10}")
     for k, v in stage.items():
         m, p = stats(v)
