@@ -845,9 +845,10 @@ class FeatureTracker:
         if motion is None:
             q, good = self._lk_pass(proc, p0, None, self._lk_fw)
         else:
-            init = (p0.reshape(-1, 2) @ motion[:, :2].T + motion[:, 2]).astype(np.float32)
+            init = cv2.transform(p0, motion)                  # (n, 1, 2) float32
             # (a copy: OpenCV writes the result into the initial positions it is given)
-            q, good = self._lk_pass(proc, p0, init.reshape(-1, 1, 2).copy(), self._lk_predicted)
+            q, good = self._lk_pass(proc, p0, init.copy(), self._lk_predicted)
+            init = init.reshape(-1, 2)
             if not good.all():
                 # the lost ones (an occlusion edge, a feature leaving the image, or a jerk) are
                 # searched again from their old positions on the full pyramid

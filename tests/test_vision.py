@@ -129,7 +129,9 @@ def test_predicted_pass_re_searches_a_sudden_jump(view, jump_deg):
     assert predicted.retracks == 1 and full.retracks == 0
     for (rp, ep), (rf, ef) in zip(res_p[12:], res_f[12:]):
         assert rp.locked and not rp.lost and rp.n >= rf.n - 2 and rp.n >= 75
-        assert np.median(ep) < 0.1 and np.percentile(ep, 95) < 0.5
+        # as accurate as the full search (which itself reaches ~0.1 px median in the frames
+        # right after an 8 deg jump: the refinement's single step from a 39 px LK track)
+        assert np.median(ep) <= np.median(ef) + 0.02 and np.percentile(ep, 95) < 0.5
     steady = tracker()
     run(steady, frames[:12], GroundTruth(view, poses[:12]))
     assert steady.retracks == 0
