@@ -131,6 +131,16 @@ def stats(ms: list[float]) -> tuple[float, float]:
     return float(np.median(a)), float(np.percentile(a, 95))
 
 
+def config_with_points(ap: argparse.ArgumentParser, path: str, points: int):
+    """The config of ``--config`` tracking ``--points`` features (detector.max_corners); a
+    bad file or too few points is a one-line error and exit 2 (shared with bench_step)."""
+    cfg = load_config_or_exit(path)
+    if points < cfg.detector.min_acquire:
+        ap.error(f"--points: expected at least detector.min_acquire = "
+                 f"{cfg.detector.min_acquire}, got {points}")
+    return replace_in(cfg, "detector.max_corners", points)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--config", default=str(DEFAULT_CONFIG), help="config file (calibration, "
@@ -141,11 +151,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
 
     cv2.setNumThreads(1)
-    cfg = load_config_or_exit(args.config)
-    if args.points < cfg.detector.min_acquire:
-        ap.error(f"--points: expected at least detector.min_acquire = "
-                 f"{cfg.detector.min_acquire}, got {args.points}")
-    cfg = replace_in(cfg, "detector.max_corners", args.points)
+    cfg = config_with_points(ap, args.config, args.points)
     calib = load_calibration(cfg.calibration.file)
     capture = calib.scaled_to(cfg.camera.width, cfg.camera.height)
     print(f"rendering {args.frames} frames {capture.width}x{capture.height} ...", flush=True)

@@ -59,11 +59,11 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from bench_pipeline import ThesisBaseline, render_sequence, stats  # noqa: E402
+from bench_pipeline import ThesisBaseline, config_with_points, render_sequence, stats  # noqa: E402
 
 from gimbal_vbac import protocol as P  # noqa: E402
 from gimbal_vbac.camera_model import load_calibration  # noqa: E402
-from gimbal_vbac.cliargs import load_config_or_exit, positive_int  # noqa: E402
+from gimbal_vbac.cliargs import positive_int  # noqa: E402
 from gimbal_vbac.config import SIM_CONFIG, replace_in  # noqa: E402
 from gimbal_vbac.control import ControlCore  # noqa: E402
 from gimbal_vbac.frames import Frame  # noqa: E402
@@ -333,12 +333,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
 
     cv2.setNumThreads(1)
-    cfg = load_config_or_exit(args.config)
-    if args.points < cfg.detector.min_acquire:
-        ap.error(f"--points: expected at least detector.min_acquire = "
-                 f"{cfg.detector.min_acquire}, got {args.points}")
-    cfg = replace_in(cfg, "detector.max_corners", args.points)
-    cfg = replace_in(cfg, "control.law", "feedforward")
+    cfg = replace_in(config_with_points(ap, args.config, args.points), "control.law", "feedforward")
     calib = load_calibration(cfg.calibration.file)
     capture = calib.scaled_to(cfg.camera.width, cfg.camera.height)
     print(f"rendering {args.frames} frames {capture.width}x{capture.height} ...", flush=True)
