@@ -36,7 +36,6 @@ from ..camera.model import CameraModel
 from ..clock import Clock
 from ..config import Config
 from ..control.wrist import Wrist
-from ..link import protocol as P
 from ..link.clocksync import FirmwareClockSync
 from ..link.ports import LinkError
 from ..link.serial_link import SerialLink

@@ -4,11 +4,9 @@ used by the law; the online estimate against it (ident/drift.py) and in telemetr
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from pathlib import Path
 
-import numpy as np
 import pytest
 import yaml
 

@@ -5,7 +5,6 @@ its EEPROM; reached from the operator UI too."""
 
 from __future__ import annotations
 
-import asyncio
 import time
 from pathlib import Path
 
@@ -14,7 +13,6 @@ import yaml
 
 from fake_controller import FakeController, make_telemetry
 from gimbal_vbac.config import SIM_CONFIG, load_config
-from gimbal_vbac.link import protocol as P
 from gimbal_vbac.link.units import calibration_from_config
 from gimbal_vbac.sim.firmware import SimulatedFirmware
 from gimbal_vbac.telemetry import State
