@@ -29,7 +29,7 @@ from typing import Any, Optional
 
 import yaml
 
-from .vocabulary import LAWS, MODES, MOTION_PROFILES
+from .vocabulary import FOLLOW_AXES, LAWS, MODES, MOTION_PROFILES
 
 __all__ = [
     "Config",
@@ -132,8 +132,22 @@ class CameraConfig:
     fps: float = opt(45.0, "Capture frame rate asked of the driver (and of the simulated camera).",
                      unit="Hz", gt=0, le=1000)
     pixel_format: str = opt("GREY", "V4L2 FOURCC.", choices=("GREY", "Y800", "YUYV", "MJPG"))
-    exposure_us: Optional[float] = opt(None, "Manual exposure time; null keeps the driver's auto "
-                                             "exposure.", unit="us", gt=0, le=1e6)
+    auto_exposure: str = opt("keep", "Exposure mode (V4L2 exposure_auto): 'keep' leaves the "
+                                     "driver's setting alone (as v4l2-ctl left it), 'manual' "
+                                     "uses exposure_us, 'aperture_priority' is the UVC auto "
+                                     "exposure.", choices=("keep", "manual", "aperture_priority"))
+    exposure_us: Optional[float] = opt(None, "Exposure time with auto_exposure 'manual' (V4L2 "
+                                             "exposure_absolute, 100 us units); null leaves it "
+                                             "alone.", unit="us", gt=0, le=1e6)
+    gain: Optional[float] = opt(None, "Sensor gain (V4L2 gain, in the driver's own units: see "
+                                      "v4l2-ctl -l); null leaves it alone.", ge=0, le=1e6)
+    constant_frame_rate: Optional[bool] = opt(None, "true: auto exposure may not lengthen the "
+                                                    "frame period (V4L2 exposure_auto_priority "
+                                                    "0), false: it may (1); null leaves it "
+                                                    "alone.")
+    power_line_hz: Optional[int] = opt(None, "Anti-flicker filter for the mains frequency (V4L2 "
+                                             "power_line_frequency): 50, 60, or 0 = off; null "
+                                             "leaves it alone.", unit="Hz", choices=(0, 50, 60))
     replay_path: Optional[str] = opt(None, "Video file or image folder for source 'replay'.",
                                      path=True)
     replay_realtime: bool = opt(False, "Replay paced at the video's rate (camera.fps for image "
@@ -298,6 +312,24 @@ class PidConfig:
 
 
 @dataclass(frozen=True)
+class FollowConfig:
+    """Pan-follow (control.mode follow), per axis: hold the view or follow the hand slowly.
+
+    docs/modes.md, "Pan-follow"."""
+
+    yaw: str = opt("follow", "Yaw (joint q1): follow the hand's slow motion, or hold the view.",
+                   choices=FOLLOW_AXES)
+    pitch: str = opt("hold", "Pitch (joint q2).", choices=FOLLOW_AXES)
+    roll: str = opt("hold", "Roll (joint q3).", choices=FOLLOW_AXES)
+    deadband_deg: float = opt(2.0, "Joint offset from the follow centre the hand may take before "
+                                   "the view follows (a soft deadband: the follow rate starts "
+                                   "from zero at its edge).", unit="deg", ge=0, le=45)
+    time_constant_s: float = opt(0.5, "Time constant of the follow beyond the deadband: a hand "
+                                      "turning at a steady rate is followed this much later.",
+                                 unit="s", ge=0.05, le=30)
+
+
+@dataclass(frozen=True)
 class ControlConfig:
     """Image-based visual servoing in joint space: q_dot = -lambda (L cVe eJe)^+ e."""
 
@@ -321,7 +353,16 @@ class ControlConfig:
                                     unit="deg/s", gt=0, le=5000)
     mode: str = opt("hold", "Control mode: hold the locked view (the law above), keep a target "
                             "centred, slew to a saved view, or direct DCT visual servoing "
-                            "(modes.*, docs/modes.md).", choices=MODES)
+                            "(modes.*, docs/modes.md); follow: hold with the axes of "
+                            "control.follow following the hand.", choices=MODES)
+    follow: FollowConfig = opt(FollowConfig, "Pan-follow: which axes follow the hand.")
+    plant_file: Optional[str] = opt(None, "Plant file written by `gimbal-vbac identify` "
+                                          "(docs/identify.md): `run` and `sim` take the law's "
+                                          "model of the loop from it (feedforward.camera_latency_s, "
+                                          "actuation_delay_s, transport_delay_s, servo_lag_s, "
+                                          "servo_natural_hz, servo_damping), and the online "
+                                          "estimate is compared with it; null = those keys.",
+                                    path=True, must_exist=True)
 
 
 @dataclass(frozen=True)
@@ -579,6 +620,59 @@ class TelemetryConfig:
 
 
 @dataclass(frozen=True)
+class MavlinkConfig:
+    """MAVLink Gimbal Protocol v2 endpoint (docs/mavlink.md), off unless endpoint is set.
+
+    Needs the optional extra ``mavlink`` (pymavlink)."""
+
+    endpoint: Optional[str] = opt(None, "pymavlink connection string: 'udpout:127.0.0.1:14550' "
+                                        "(send to a ground station), 'udpin:0.0.0.0:14555' "
+                                        "(listen), 'tcp:host:port', or a serial port "
+                                        "'/dev/ttyS1,57600'; null: no MAVLink.")
+    system_id: int = opt(1, "Our MAVLink system id (the vehicle's, when on one).", ge=1, le=255)
+    component_id: int = opt(154, "Our MAVLink component id (154 = MAV_COMP_ID_GIMBAL).",
+                            ge=1, le=255)
+    heartbeat_hz: float = opt(1.0, "HEARTBEAT rate.", unit="Hz", gt=0, le=10)
+    status_hz: float = opt(5.0, "GIMBAL_MANAGER_STATUS rate.", unit="Hz", gt=0, le=50)
+    attitude_hz: float = opt(10.0, "GIMBAL_DEVICE_ATTITUDE_STATUS rate.", unit="Hz", gt=0, le=100)
+
+
+@dataclass(frozen=True)
+class TouchTransformConfig:
+    """Touchscreen to screen: applied to the normalized touch position in this order."""
+
+    swap_xy: bool = opt(False, "Swap the touch axes (the panel's x runs along the screen's y).")
+    flip_x: bool = opt(False, "Mirror left-right (after the swap).")
+    flip_y: bool = opt(False, "Mirror top-bottom (after the swap).")
+    rotate_deg: int = opt(0, "Rotate clockwise, as the display's rotate= option (after the "
+                             "flips).", unit="deg", choices=(0, 90, 180, 270))
+
+
+@dataclass(frozen=True)
+class UiConfig:
+    """The touchscreen UI on the Linux console: touch input read from /dev/input (evdev)."""
+
+    touch: str = opt("auto", "Read the touchscreen with evdev: 'auto' on the Linux console "
+                             "(TERM=linux, where the terminal reports no mouse), 'on' always, "
+                             "'off' never.", choices=("auto", "on", "off"))
+    touch_device: Optional[str] = opt(None, "Touchscreen: an event device path "
+                                            "(/dev/input/by-path/...), or part of its name; "
+                                            "null = the first device with absolute "
+                                            "(multi)touch position, direct input first.")
+    touch_transform: TouchTransformConfig = opt(TouchTransformConfig,
+                                                "Axis swap, mirroring and rotation of touches.")
+    touch_range: Optional[tuple[float, float, float, float]] = opt(
+        None, "Raw touch values at the screen's edges: x_min, x_max, y_min, y_max in the "
+              "panel's own axes (ascending; written by the tap-the-corners calibration); "
+              "null = the range the device reports.", ge=-1e7, le=1e7, length=4)
+    log_file: Optional[str] = opt(None, "Where the controller logs while the UI owns its "
+                                        "terminal (run --tui, sim --realtime --tui) and no "
+                                        "journal is attached; null = "
+                                        "$XDG_STATE_HOME/gimbal-vbac/controller.log "
+                                        "(~/.local/state/...).", path=True)
+
+
+@dataclass(frozen=True)
 class LoggingConfig:
     level: str = opt("INFO", "Log level.", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
 
@@ -659,6 +753,8 @@ class Config:
         _default_servos(), "The three servos (yaw q1, pitch q2, roll q3), in joint order.", length=3)
     serial: SerialConfig = opt(SerialConfig, "Serial link.")
     telemetry: TelemetryConfig = opt(TelemetryConfig, "Control socket and telemetry.")
+    mavlink: MavlinkConfig = opt(MavlinkConfig, "MAVLink gimbal endpoint.")
+    ui: UiConfig = opt(UiConfig, "Touchscreen UI.")
     logging: LoggingConfig = opt(LoggingConfig, "Logging.")
     sim: SimConfig = opt(SimConfig, "Simulator.")
 
@@ -937,6 +1033,12 @@ def _check_servos(cfg: Config) -> list[tuple[str, str]]:
 
 def _check_control(cfg: Config) -> list[tuple[str, str]]:
     out: list[tuple[str, str]] = []
+    if cfg.control.plant_file:
+        from .ident.plant_file import PlantFileError, load_plant_file   # (it uses this module)
+        try:
+            load_plant_file(cfg.control.plant_file)
+        except PlantFileError as exc:
+            out.extend(("control.plant_file", line) for line in exc.errors)
     g = cfg.control.gain
     if g.lambda_inf > g.lambda0:
         out.append(("control.gain.lambda_inf",
@@ -974,9 +1076,21 @@ def _check_camera(cfg: Config) -> list[tuple[str, str]]:
     out: list[tuple[str, str]] = []
     if cfg.camera.reopen_backoff_max_s < cfg.camera.reopen_backoff_min_s:
         out.append(("camera.reopen_backoff_max_s", "expected a value >= reopen_backoff_min_s"))
+    if cfg.camera.exposure_us is not None and cfg.camera.auto_exposure != "manual":
+        out.append(("camera.exposure_us", f"expected null unless camera.auto_exposure is "
+                                          f"'manual' (the driver ignores a time under auto "
+                                          f"exposure), got {cfg.camera.exposure_us:g} with "
+                                          f"auto_exposure {cfg.camera.auto_exposure!r}"))
+    if cfg.camera.auto_exposure == "manual" and cfg.camera.exposure_us is None:
+        out.append(("camera.exposure_us", "expected an exposure time with camera.auto_exposure "
+                                          "'manual', got null"))
     if cfg.camera.source == "replay" and not cfg.camera.replay_path:
         out.append(("camera.replay_path", "expected a video file or image folder for source "
                                           "'replay', got null"))
+    r = cfg.ui.touch_range
+    if r is not None and not (r[0] < r[1] and r[2] < r[3]):
+        out.append(("ui.touch_range", f"expected x_min < x_max and y_min < y_max (mirroring is "
+                                      f"ui.touch_transform's flip_x / flip_y), got {list(r)}"))
     return out
 
 

@@ -68,6 +68,8 @@ class Telemetry:
     at_limit: tuple[bool, bool, bool] = (False, False, False)
     gains: tuple[float, float, float] = (0.0, 0.0, 0.0)           # lambda0, lambda_inf, slope
     law: str = "proportional"
+    law_params: dict[str, Any] = field(default_factory=dict)      # the active law's tunables:
+    #   its config section's keys and values (control.gain / control.feedforward / control.pid)
     link: LinkStatus = field(default_factory=LinkStatus)
     image_size: tuple[int, int] = (0, 0)              # (width, height) of the processing image
     points_px: np.ndarray | None = None               # (N, 2) float32 tracked features
@@ -79,7 +81,7 @@ class Telemetry:
     loop_stall_max_ms: float = math.nan
     loop_stall_p99_ms: float = math.nan
     # control modes (docs/modes.md)
-    mode: str = "hold"                                # hold | centre | slew | dct
+    mode: str = "hold"                                # hold | centre | slew | dct | follow
     mode_phase: str = ""                              # centre: tracking/lost/search; slew:
     #                                                   point/match/track/done/failed; dct: servo/converged/lost
     mode_reason: str = ""                             # slew failure / DCT lost reason, one line
@@ -90,6 +92,14 @@ class Telemetry:
     slew_planned_s: float = math.nan                  # planned slew duration
     dct_iterations: int = 0
     dct_converged: bool = False
+    # the law's online estimate of the loop timing (docs/control.md) and how it compares with
+    # the plant file (docs/identify.md); NaN / False / 0 for a law that does not estimate it
+    est_camera_latency_ms: float = math.nan
+    est_servo_lag_ms: float = math.nan               # equivalent lag (2 zeta / wn: second order)
+    est_servo_natural_hz: float = math.nan           # NaN: the first-order model
+    est_converged: bool = False                      # the last evaluation confirmed the estimate
+    est_updates: int = 0                             # times the estimate moved
+    plant_drift: str = ""                            # one line while off the plant file, else ""
 
     def to_json(self, *, with_points: bool = True, with_preview: bool = False) -> dict[str, Any]:
         """JSON-able dict (arrays as nested lists, rounded to keep socket lines short)."""
@@ -103,6 +113,7 @@ class Telemetry:
             "q_deg": [_r(x, 3) for x in self.q_deg], "q_dot_deg_s": [_r(x, 3) for x in self.q_dot_deg_s],
             "joint_lower_deg": list(self.joint_lower_deg), "joint_upper_deg": list(self.joint_upper_deg),
             "at_limit": list(self.at_limit), "gains": list(self.gains), "law": self.law,
+            "law_params": dict(self.law_params),
             "link": {k: (_r(v, 3) if isinstance(v, float) else v) for k, v in vars(self.link).items()},
             "image_size": list(self.image_size), "message": self.message,
             "mode": self.mode, "mode_phase": self.mode_phase, "mode_reason": self.mode_reason,
@@ -112,6 +123,11 @@ class Telemetry:
             "dct_iterations": self.dct_iterations, "dct_converged": self.dct_converged,
             "loop_stall_max_ms": _r(self.loop_stall_max_ms, 3),
             "loop_stall_p99_ms": _r(self.loop_stall_p99_ms, 3),
+            "est_camera_latency_ms": _r(self.est_camera_latency_ms, 3),
+            "est_servo_lag_ms": _r(self.est_servo_lag_ms, 3),
+            "est_servo_natural_hz": _r(self.est_servo_natural_hz, 3),
+            "est_converged": self.est_converged, "est_updates": self.est_updates,
+            "plant_drift": self.plant_drift,
         }
         if with_points:
             out["points_px"] = _pts(self.points_px)
@@ -141,6 +157,7 @@ class Telemetry:
             joint_upper_deg=tuple(map(float, d["joint_upper_deg"])),
             at_limit=tuple(map(bool, d["at_limit"])), gains=tuple(map(float, d["gains"])),
             law=str(d.get("law", "")),
+            law_params={str(k): v for k, v in (d.get("law_params") or {}).items()},
             link=LinkStatus(**{k: (_f(v) if k == "rtt_ms" else v) for k, v in d["link"].items()}),
             image_size=tuple(d["image_size"]),
             points_px=_arr(d.get("points_px")), desired_px=_arr(d.get("desired_px")),
@@ -155,6 +172,12 @@ class Telemetry:
             dct_converged=bool(d.get("dct_converged", False)),
             loop_stall_max_ms=_f(d.get("loop_stall_max_ms")),
             loop_stall_p99_ms=_f(d.get("loop_stall_p99_ms")),
+            est_camera_latency_ms=_f(d.get("est_camera_latency_ms")),
+            est_servo_lag_ms=_f(d.get("est_servo_lag_ms")),
+            est_servo_natural_hz=_f(d.get("est_servo_natural_hz")),
+            est_converged=bool(d.get("est_converged", False)),
+            est_updates=int(d.get("est_updates", 0)),
+            plant_drift=str(d.get("plant_drift", "")),
         )
 
 
@@ -184,6 +207,9 @@ class CommandKind(str, enum.Enum):
     DISABLE = "disable"        # servo pulses off (limp)
     CLEAR_FAILSAFE = "clear_failsafe"  # leave a latched firmware failsafe (then enable)
     SET_GAINS = "set_gains"    # args: lambda0, lambda_inf, slope (1/s)
+    SET_FEEDFORWARD = "set_feedforward"  # args: any of control.feedforward's keys (live)
+    SET_PID = "set_pid"        # args: any of control.pid's keys kp, ki, kd (live)
+    JOG = "jog"                # args: joint (0..2), delta_deg: a manual, speed-limited move
     SAVE_VIEW = "save_view"    # args: name (saved views, modes.views.directory)
     GOTO_VIEW = "goto_view"    # args: name: slew to a saved view (switches to the slew mode;
     #                            in the dct mode: a joint move, then DCT to the view's image)
@@ -191,6 +217,9 @@ class CommandKind(str, enum.Enum):
     DELETE_VIEW = "delete_view"  # args: name
     SET_MODE = "set_mode"      # args: mode (hold | centre | slew | dct)
     SELECT_TARGET = "select_target"  # args: rect_px [x0, y0, x1, y1] capture px (optional)
+    SET_ATTITUDE = "set_attitude"  # args: yaw_deg, pitch_deg[, roll_deg] (camera relative to the
+    #                            base, docs/mavlink.md) or *_rate_deg_s; [follow]: per-axis hold/follow
+    SET_FOLLOW = "set_follow"  # args: yaw/pitch/roll: hold | follow (the follow mode, docs/modes.md)
     STOP = "stop"              # shut the controller down cleanly
 
 

@@ -27,7 +27,9 @@ from ..telemetry import CommandResult, State
 from ..vision.tracker import FeatureTracker, LockError, TrackResult
 from . import MODES, controller_for
 from .centre import CentreController, TargetError, TargetSelector
+from .attitude import AttitudeMove, euler_to_matrix
 from .dct import DctController
+from .follow import FollowController
 from .slew import SlewController
 from .views import ViewError, ViewStore, make_view
 
@@ -95,13 +97,17 @@ class ModeRunner:
         self._slew_carry = False
         self._centre_carry = False
         self.log: list[tuple[float, str, str]] = []
+        # commanded attitudes (MAVLink, set_attitude) and the follow mode's axes
+        self.attitude = AttitudeMove(cfg)
+        self.moving = False               # an attitude move (or rate move) drives
+        self.follow = FollowController(cfg)
 
     # ------------------------------------------------------------------ per frame
 
     def controller(self, mode: Optional[str] = None):
         """The (cached) controller of ``mode`` (default: the current one); None for hold."""
         mode = self.mode if mode is None else mode
-        if mode == "hold":
+        if mode in ("hold", "follow"):
             return None
         if mode not in self._ctls:
             self._ctls[mode] = controller_for(self.cfg, self.camera, mode)
@@ -112,7 +118,7 @@ class ModeRunner:
         state machine waits)."""
         if state in (State.FAULT, State.HOME):
             return False
-        if self.slewing:
+        if self.slewing or self.moving:
             return True
         return self.mode == "dct" and (self.dct_active or (self._dct_wanted(state)
                                                            and self.host.link_ready))
@@ -123,9 +129,14 @@ class ModeRunner:
         the state transitions; ``owns_frame``: :meth:`owns_state` at the frame's start (then
         a slew or DCT servoing drives), else a centre target in HOLD does."""
         if owns_frame:
+            if self.moving:
+                return self._attitude_step(frame, dt)
             return self._slew_step(res, frame, dt) if self.slewing else self._dct_step(frame, dt)
         if self.centring and self.host.state is State.HOLD:
             return self._centre_step(res, frame, dt)
+        if self.mode == "follow" and self.host.state is State.HOLD and res.locked \
+                and not res.lost and res.n >= 3:
+            return self._follow_step(res, frame, dt)
         return None
 
     @property
@@ -153,20 +164,14 @@ class ModeRunner:
         law = core.law_impl
         accel_f = rate_f = horizon_f = 1.0
         levels = getattr(law, "LEVELS", None)
-        if levels is not None and self._rang(law):
+        if levels is not None:
+            # the level the hold law's guard has measured best on this plant (it judges the
+            # law's own q*; a mode's q* from a target's few features is noisier): a mode
+            # does not predict harder than the hold law found safe
             _, accel_f, rate_f, horizon_f = levels[law.level]
         horizon = horizon_f * ((now - t_exp) + ff.actuation_delay_s + core.servo.equivalent_lag_s) \
             if ff.latency_compensation else 0.0
         return LoopTiming(t_exp, core.servo.at(t_exp), horizon, accel_f, rate_f)
-
-    @staticmethod
-    def _rang(law) -> bool:
-        """The hold law's guard has seen this plant ring (its prediction level was backed off
-        for that, not only held low until the timing estimate is confirmed). The modes then
-        predict at the law's level, else at the full one: the guard judges the law's own q*
-        (its thresholds are set for it; a mode's q* from a target's few features is noisier,
-        and fed to the guard it stepped a centring on the sine base down to 'none')."""
-        return any("rings" in why for _, _, _, why in getattr(law, "guard_events", ()))
 
     def _law_disturbance(self) -> Optional[DisturbanceFit]:
         return getattr(self.host.core.law_impl, "disturbance", None)
@@ -208,6 +213,34 @@ class ModeRunner:
         out = self.host.core.adopt(ctl.step(self.selector.locate(res, frame.image),
                                             timing.t_exp_s, dt, timing, res))
         return out
+
+    def _follow_step(self, res: TrackResult, frame: Frame, dt: float) -> ControlOutput:
+        """The hold law on the desired features moved by the followed axes (modes/follow.py)."""
+        host = self.host
+        s_star = self.follow.desired(res.xy_desired_norm, host.core.q_cmd, dt,
+                                     (int(res.locks), int(res.relocks)))
+        return host.core.step(res.xy_norm, s_star, frame.t_capture_s, host.clock.now(), dt)
+
+    def _attitude_step(self, frame: Frame, dt: float) -> ControlOutput:
+        """A commanded attitude: the planned move (open loop in joint space: the attitude is
+        relative to the base), then the view reached is held (relock, HOLD)."""
+        mv = self.attitude
+        t = frame.t_capture_s - self.cfg.control.feedforward.camera_latency_s
+        out = self.host.core.adopt(mv.step(t, dt))
+        if mv.done:
+            self.moving = False
+            self._relock_or_idle(frame.t_capture_s, "attitude reached")
+            self.follow.reset(self.host.core.q_cmd)
+            self._event("attitude_done", f"{mv.planned_time_s:.3f} s planned")
+        return out
+
+    def _end_move(self, why: str) -> None:
+        """Stop an attitude move where it is (the core takes the setpoint)."""
+        if self.moving:
+            self.attitude.cancel()
+            self.moving = False
+            self.host.core.reset(np.array(self.attitude.q_cmd, float), self.host.clock.now())
+            self._event("attitude_stopped", why)
 
     def _dct_wanted(self, state: State) -> bool:
         """DCT servoing should start: on request (hold, goto_view) or in a servoing state."""
@@ -297,7 +330,10 @@ class ModeRunner:
 
     def locked(self, res: Optional[TrackResult]) -> str:
         """The tracker was just locked (ACQUIRE, or a hold command): centre mode takes its
-        target. Returns a note for the operator ('' when there is nothing to say)."""
+        target; follow mode follows from here. Returns a note for the operator ('' when there
+        is nothing to say)."""
+        if self.mode == "follow":
+            self.follow.reset(self.host.core.q_cmd)
         if self.mode != "centre" or self.selector.acquired:
             return ""
         try:
@@ -310,6 +346,7 @@ class ModeRunner:
     def fault(self, reason: str) -> None:
         """The controller enters FAULT: a timed slew plan cannot survive the gap; the setpoint
         goes back to the core where the slew left it."""
+        self._end_move(f"fault: {reason}")
         if not self.slewing:
             return
         ctl = self.controller("slew")
@@ -342,6 +379,7 @@ class ModeRunner:
         """Release, re-acquire or home: whatever mode drives hands the setpoint back to the
         core, where it is."""
         core, t = self.host.core, self.host.clock.now()
+        self._end_move(why)
         if self.slewing:
             self.controller("slew").cancel(why)
             self.slewing = False
@@ -376,7 +414,9 @@ class ModeRunner:
             self._hand_back(ctl, t)
         if self.slewing:
             self.controller("slew").cancel("mode changed")
-        if self.mode in ("dct", "centre") and host.tracker.locked:
+        self._end_move("mode changed")
+        # (follow: the desired view has turned away from the tracker's reference)
+        if self.mode in ("dct", "centre", "follow") and host.tracker.locked:
             try:              # the hold law holds the view reached, not an old reference
                 host.tracker.relock()
             except LockError:
@@ -402,6 +442,9 @@ class ModeRunner:
             ctl.reset(host.core.q_cmd, t)
         self._event("mode", mode)
         msg = f"mode {mode}"
+        if mode == "follow":
+            self.follow.reset(host.core.q_cmd)
+            msg += f" ({self.follow.describe()})"
         if mode == "dct":
             if host.state in (State.IDLE, State.ACQUIRE, State.HOLD, State.RECOVER):
                 self.dct_pending = True
@@ -480,6 +523,62 @@ class ModeRunner:
         return CommandResult(True, f"{len(names)} views" + (": " + ", ".join(names) if names else ""),
                              {"views": names})
 
+    def _follow_from_here(self) -> None:
+        """Follow from the current joints and view: the tracker takes the view reached as its
+        reference first (else the desired features would jump back to the old reference)."""
+        host = self.host
+        if host.tracker.locked:
+            try:
+                host.tracker.relock()
+            except LockError:
+                pass
+        self.follow.reset(host.core.q_cmd)
+
+    def cmd_set_follow(self, args: dict) -> CommandResult:
+        """Per-axis hold/follow; the mode becomes follow (any axis follows) or hold."""
+        was_following = self.mode == "follow"
+        self.follow.set_axes(args)
+        mode = "follow" if self.follow.following else "hold"
+        msg = self.set_mode(mode, None) if mode != self.mode else f"mode {mode}"
+        if mode == "follow" and was_following:
+            self._follow_from_here()
+        return CommandResult(True, f"{msg}: {self.follow.describe()}")
+
+    def cmd_set_attitude(self, args: dict) -> CommandResult:
+        """A planned move to a camera attitude relative to the base (already checked against
+        the joint range by the command table), or a rate move; afterwards hold (or follow,
+        per ``follow``) the view reached."""
+        host = self.host
+        if "follow" in args:
+            self.follow.set_axes(args["follow"])
+            base = "follow" if self.follow.following else "hold"
+        else:                     # hold or follow stay; any other mode gives way to hold
+            base = self.mode if self.mode in ("hold", "follow") else "hold"
+        if self.mode != base:
+            self.set_mode(base, None)
+        self._end_move("new attitude command")
+        t = host.clock.now() - self.cfg.control.feedforward.camera_latency_s
+        self.reason = ""
+        if "rates_deg_s" in args:
+            rates = np.radians(args["rates_deg_s"])
+            if not rates.any():
+                self._relock_or_idle(host.clock.now(), "attitude rates stopped")
+                return CommandResult(True, "rates zero: holding here")
+            self.attitude.start_rates(rates, host.core.q_cmd, t)
+            self.moving = True
+            self._event("attitude_rates", str(tuple(args["rates_deg_s"])))
+            return CommandResult(True, "attitude rates (yaw, pitch, roll) %g, %g, %g deg/s"
+                                 % tuple(args["rates_deg_s"]))
+        yaw, pitch, roll = args["attitude_deg"]
+        R = euler_to_matrix(*np.radians([yaw, pitch, roll]))
+        planned = self.attitude.start(R, host.core.q_cmd, t)
+        self.moving = True
+        self._event("attitude", f"{yaw:g}, {pitch:g}, {roll:g}")
+        after = self.follow.describe() if base == "follow" else "hold"
+        return CommandResult(True, f"to yaw {yaw:g}, pitch {pitch:g}, roll {roll:g} deg: "
+                                   f"{planned:.2f} s planned, then {after}",
+                             {"planned_time_s": planned})
+
     def cmd_delete_view(self, args: dict) -> CommandResult:
         try:
             self.views.delete(args["name"])
@@ -498,6 +597,16 @@ class ModeRunner:
         d: dict[str, Any] = dict(mode=self.mode, mode_reason=self.reason,
                                  capture_size=capture_size, views=self.view_names)
         ctl = self._ctls.get(self.mode)
+        if self.moving:
+            mv = self.attitude
+            d["mode_phase"] = f"attitude {mv.phase}"
+            if mv.phase == "move" and mv.plan is not None:
+                t = now - self.cfg.control.feedforward.camera_latency_s
+                d["slew_planned_s"] = mv.planned_time_s
+                d["slew_progress"] = float(mv.plan.progress(t)[0])
+            return d
+        if self.mode == "follow":
+            d["mode_phase"] = self.follow.describe()
         if self.mode == "centre" and ctl is not None:
             d["mode_phase"] = ctl.phase if self.selector.acquired else "no target"
             box = self.selector.region_px()

@@ -20,9 +20,9 @@ from pathlib import Path
 from typing import Any, Callable
 
 from .. import config as _config
-from ..config import GainConfig
+from ..config import FeedForwardConfig, GainConfig, PidConfig
 from ..telemetry import CommandKind, State
-from ..vocabulary import GAIN_KEYS, MODES
+from ..vocabulary import FOLLOW_AXES, GAIN_KEYS, MODES
 
 __all__ = ["RequestError", "CommandSpec", "COMMANDS", "validate_command", "validate_gains",
            "VIEW_NAME_RE", "quote_list", "describe", "unknown_key", "reject_unknown_keys",
@@ -182,6 +182,114 @@ def _target_args(args: dict, cfg=None) -> dict:
     return {"rect_px": (x0, y0, x1, y1)}
 
 
+_ANGLE_KEYS = ("yaw_deg", "pitch_deg", "roll_deg")
+_RATE_KEYS = ("yaw_rate_deg_s", "pitch_rate_deg_s", "roll_rate_deg_s")
+_FOLLOW_KEYS = ("yaw", "pitch", "roll")
+# Largest commanded attitude rate (a bound on bad input; the servos reach 600 deg/s).
+ATTITUDE_RATE_MAX_DEG_S = 360.0
+
+
+def _follow_settings(value: Any, field: str) -> dict:
+    if not isinstance(value, dict) or not value:
+        raise RequestError(field, f"expected an object with some of {quote_list(_FOLLOW_KEYS)}, "
+                                  f"got {describe(value)}")
+    reject_unknown_keys(value, _FOLLOW_KEYS, f"{field}.")
+    for k, v in value.items():
+        if v not in FOLLOW_AXES:
+            raise RequestError(f"{field}.{k}", f"expected one of {quote_list(FOLLOW_AXES)}, "
+                                               f"got {describe(v)}")
+    return dict(value)
+
+
+def _follow_args(args: dict, cfg=None) -> dict:
+    if not args:
+        raise RequestError("args", f"expected some of {quote_list(_FOLLOW_KEYS)}")
+    return _follow_settings(args, "args")
+
+
+def _number(args: dict, key: str, lo: float, hi: float, what: str) -> float:
+    v = args[key]
+    if not is_number(v) or not math.isfinite(v) or not lo <= v <= hi:
+        raise RequestError(f"args.{key}", f"expected {what} in [{lo:g}, {hi:g}], got {describe(v)}")
+    return float(v)
+
+
+def _attitude_args(args: dict, cfg=None) -> dict:
+    """An attitude (yaw_deg, pitch_deg, roll_deg: the camera relative to the base, intrinsic
+    z-y'-x'', docs/mavlink.md) within the joint range of the running config -- refused, never
+    clamped -- or rates (*_rate_deg_s); optional per-axis follow settings."""
+    from ..modes.attitude import AttitudeError, AttitudeKinematics, euler_to_matrix
+    reject_unknown_keys(args, _ANGLE_KEYS + _RATE_KEYS + ("follow",))
+    out: dict[str, Any] = {}
+    if "follow" in args:
+        out["follow"] = _follow_settings(args["follow"], "args.follow")
+    angles = [k for k in _ANGLE_KEYS if k in args]
+    rates = [k for k in _RATE_KEYS if k in args]
+    if angles and rates:
+        raise RequestError("args", "expected an attitude (yaw_deg, pitch_deg[, roll_deg]) or "
+                                   "rates (*_rate_deg_s), not both")
+    if rates:
+        out["rates_deg_s"] = tuple(
+            _number(args, k, -ATTITUDE_RATE_MAX_DEG_S, ATTITUDE_RATE_MAX_DEG_S, "a rate (deg/s)")
+            if k in args else 0.0 for k in _RATE_KEYS)
+        return out
+    for k in ("yaw_deg", "pitch_deg"):
+        if k not in args:
+            raise RequestError(f"args.{k}", "missing required key")
+    yaw, pitch = (_number(args, k, -180.0, 180.0, "an angle (deg)") for k in ("yaw_deg", "pitch_deg"))
+    roll = _number(args, "roll_deg", -180.0, 180.0, "an angle (deg)") if "roll_deg" in args else 0.0
+    base = cfg if cfg is not None else _config.Config(calibration=_config.CalibrationConfig(file=""))
+    try:
+        AttitudeKinematics(base).joints_for_attitude(
+            euler_to_matrix(math.radians(yaw), math.radians(pitch), math.radians(roll)))
+    except AttitudeError as exc:
+        raise RequestError("args", f"attitude yaw {yaw:g}, pitch {pitch:g}, roll {roll:g} deg "
+                                   f"{exc}") from None
+    out["attitude_deg"] = (yaw, pitch, roll)
+    return out
+
+
+def _section_args(cls: type, section: str) -> Schema:
+    """Live tuning of one config section (set_feedforward, set_pid): any non-empty subset of
+    its keys, each checked by the config loader against the schema (the same message as a
+    bad config file); the keys not given keep their running values."""
+    keys = tuple(f.name for f in dataclasses.fields(cls))
+
+    def check(args: dict, cfg=None) -> dict:
+        reject_unknown_keys(args, keys)
+        if not args:
+            raise RequestError("args", f"expected at least one of {quote_list(keys)}")
+        source = section
+        loader = _config._Loader(source, Path.cwd())
+        value = loader.dataclass_value(cls, dict(args), "args")
+        if loader.errors:
+            field, _, message = loader.errors[0][len(source) + 2:].partition(": ")
+            raise RequestError(field, message)
+        return {k: getattr(value, k) for k in args}
+    return check
+
+
+# A jog step: at most this far per command (the operator taps again for more).
+JOG_MAX_STEP_DEG = 10.0
+
+
+def _jog_args(args: dict, cfg=None) -> dict:
+    reject_unknown_keys(args, ("joint", "delta_deg"))
+    joint, delta = args.get("joint"), args.get("delta_deg")
+    if joint is None or delta is None:
+        raise RequestError("args.joint" if joint is None else "args.delta_deg",
+                           "missing required key")
+    if isinstance(joint, bool) or joint not in (0, 1, 2):
+        raise RequestError("args.joint", f"expected 0 (yaw), 1 (pitch) or 2 (roll), "
+                                         f"got {describe(joint)}")
+    if not is_number(delta) or not math.isfinite(delta) or abs(delta) > JOG_MAX_STEP_DEG \
+            or delta == 0:
+        raise RequestError("args.delta_deg", f"expected a non-zero number of degrees in "
+                                             f"[-{JOG_MAX_STEP_DEG:g}, {JOG_MAX_STEP_DEG:g}], "
+                                             f"got {describe(delta)}")
+    return {"joint": int(joint), "delta_deg": float(delta)}
+
+
 # ---- the table ------------------------------------------------------------------------------
 
 ANY_STATE = frozenset(State)
@@ -228,13 +336,27 @@ COMMANDS: dict[CommandKind, CommandSpec] = {s.kind: s for s in (
     # not in FAULT: the loop is not servoing, and a gain change cannot be seen to act
     _spec(K.SET_GAINS, NOT_IN_FAULT, "the adaptive gain: lambda0 (at most 0.25 * camera.fps), "
                                      "lambda_inf, slope (1/s)", _gains_args),
+    _spec(K.SET_FEEDFORWARD, NOT_IN_FAULT, "tune the feedforward law live: any of "
+          "control.feedforward's keys", _section_args(FeedForwardConfig, "set_feedforward")),
+    _spec(K.SET_PID, NOT_IN_FAULT, "tune the pid law live: any of kp, ki, kd",
+          _section_args(PidConfig, "set_pid")),
+    _spec(K.JOG, NOT_IN_FAULT, "move one joint by hand by delta_deg (releases the lock; "
+          "speed-limited)", _jog_args),
     _spec(K.SAVE_VIEW, NOT_IN_FAULT, "save the current view under a name", _view_name_args),
     _spec(K.GOTO_VIEW, NOT_IN_FAULT, "go to a saved view", _view_name_args),
     _spec(K.LIST_VIEWS, NOT_IN_FAULT, "the saved views' names"),
     _spec(K.DELETE_VIEW, NOT_IN_FAULT, "delete a saved view", _view_name_args),
-    _spec(K.SET_MODE, NOT_IN_FAULT, "switch the control mode (hold, centre, slew, dct)", _mode_args),
+    _spec(K.SET_MODE, NOT_IN_FAULT, "switch the control mode (hold, centre, slew, dct, follow)",
+          _mode_args),
     _spec(K.SELECT_TARGET, NOT_IN_FAULT, "centre on the features in rect_px (or the cluster)",
           _target_args),
+    # not while homing: the move would start from where the homing move leaves the joints
+    _spec(K.SET_ATTITUDE, NOT_IN_FAULT - {State.HOME},
+          "a planned move to a camera attitude relative to the base (yaw_deg, pitch_deg, "
+          "roll_deg), or rates (*_rate_deg_s); then hold (or follow) the view there",
+          _attitude_args),
+    _spec(K.SET_FOLLOW, NOT_IN_FAULT, "per axis (yaw, pitch, roll) hold the view or follow the "
+                                      "hand (the follow mode)", _follow_args),
     _spec(K.STOP, ANY_STATE, "shut the controller down cleanly"),
 )}
 del K

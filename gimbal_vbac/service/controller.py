@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures
+import dataclasses
 import logging
 import math
 import signal
@@ -42,7 +43,7 @@ import numpy as np
 from ..camera.model import CameraModel
 from ..clock import Clock
 from ..link.clocksync import FirmwareClockSync
-from ..config import Config
+from ..config import Config, replace_in
 from ..control.core import ControlCore, rotation_error_deg
 from ..control.output import ControlOutput
 from ..camera.frames import Frame, SourceError
@@ -55,6 +56,8 @@ from .recorder import STAGES, Recorder
 from ..link.units import pulse_us_to_angle, servo_arrays
 from ..telemetry import Command, CommandKind, CommandResult, LinkStatus, State, Telemetry
 from ..vision.tracker import FeatureTracker, LockError, TrackResult
+from ..ident.drift import DriftWatch
+from ..ident.plant_file import apply_plant_file, load_plant_file
 from .commands import COMMANDS, RequestError
 from .supervisor import FrameGate, FreezeDetector, ResumeLimiter
 from .loop_health import LoopHealth
@@ -67,6 +70,9 @@ _STATE_INDEX = {s: i for i, s in enumerate(State)}
 # A source that delivers nothing for this many frame periods has failed (the V4L2 grabber
 # reopens the device by itself; we only stop streaming meanwhile).
 CAMERA_TIMEOUT_FRAMES = 10
+# A longer gap between two processed frames is handled as a fault: the setpoints after it are
+# rate-limited (control.resume_speed_deg_s). About 7 frames at 45 fps.
+FRAME_GAP_S = 0.15
 # Frame waits are sliced so the loop keeps feeding the systemd watchdog (WatchdogSec=2).
 READ_SLICE_S = 0.25
 # Homing speed of the host-side slew to the home pose (the firmware slews too).
@@ -123,6 +129,13 @@ class Controller:
                  camera: CameraModel, recorder: Optional[Recorder] = None,
                  notifier: Any = None, frame_hook: Optional[Callable] = None,
                  config_path: Optional[str] = None):
+        # the law's model of the loop from the identified plant (docs/identify.md); the
+        # config loader has validated the file
+        self.plant_file = load_plant_file(cfg.control.plant_file) \
+            if cfg.control.plant_file else None
+        if self.plant_file is not None:
+            cfg = apply_plant_file(cfg, self.plant_file)
+        self._drift = DriftWatch(self.plant_file) if self.plant_file is not None else None
         self.cfg = cfg
         self.source = source
         self.link = link
@@ -138,6 +151,8 @@ class Controller:
         self.stats = RunStats()
         self.state = State.IDLE
         self.state_log: list[tuple[float, str, str]] = []   # (controller time, state, why)
+        # faults noticed without a state change (stale frames), for the sim's report
+        self.events: deque[tuple[float, str, str]] = deque(maxlen=1000)
         self.message = ""
         self._cal = servo_arrays(cfg.servos)
         self._home = np.radians(cfg.kinematics.home_deg)
@@ -503,11 +518,14 @@ class Controller:
         it instead of its centre pulses). Returns that pose (rad, clipped to the limits)."""
         status = await link.get_status()
         q = pulse_us_to_angle(np.asarray(status.pulses_us, float), self._cal)
-        if not status.enabled and self._last_sent_q is not None and hasattr(link, "preset"):
-            await link.preset(self._last_sent_q)
-            q = np.array(self._last_sent_q, float)
         if status.failsafe:
             await link.clear_failsafe()
+        if not status.enabled and self._last_sent_q is not None:
+            # reset (or disabled): the firmware's pulses are its centres, not where the servos
+            # stayed; start from where our model says they are
+            q = np.clip(self.core.servo.at(self.clock.now()), self.core.wrist.lower_rad,
+                        self.core.wrist.upper_rad)
+            await link.preset(q)
         await link.enable()
         self._naks_state = link.stats().naks.get(P.NakCode.STATE, 0)
         return np.clip(q, self.core.wrist.lower_rad, self.core.wrist.upper_rad)
@@ -518,8 +536,9 @@ class Controller:
         t_start = self.clock.now()
         w0 = time.perf_counter()
         st = self.stats
-        if not self._frame_gate.admit(frame.t_capture_s):
+        if not self._frame_gate.admit(frame.t_capture_s, t_start):
             st.frames_stale = self._frame_gate.stale       # dropped, counted, not processed
+            self.events.append((self.clock.now(), "stale_frame", f"frame {frame.index}"))
             if st.frames_stale == 1 or st.frames_stale % 100 == 0:
                 log.warning("frame %d: capture stamp %.4f s not after the last one; dropped "
                             "(%d so far)", frame.index, frame.t_capture_s, st.frames_stale)
@@ -534,6 +553,10 @@ class Controller:
         if self._t_prev_capture is not None:
             period = frame.t_capture_s - self._t_prev_capture
             self._loop_dt.append(period)            # for the smoothed loop rate in telemetry
+            if period > FRAME_GAP_S and self.state is not State.FAULT:
+                # frames were missing (dropped, stale, a stalled host): the hand moved
+                # meanwhile; approach the law's setpoint as after a fault, not as a jump
+                self._resume.arm(self.core.q_cmd)
         else:
             period = 1.0 / self.cfg.camera.fps
         dt = min(max(period, 1e-4), 0.5)
@@ -546,7 +569,8 @@ class Controller:
         self._check_link()
         out = self._control_step(res, frame, dt)
         if self._resume.active:
-            out = self.core.adopt(self._resume.apply(out, dt))
+            # (a frame period at most: after a gap, dt spans the gap, not the step being sent)
+            out = self.core.adopt(self._resume.apply(out, min(dt, 1.0 / self.cfg.camera.fps)))
         w2 = time.perf_counter()
 
         sent = False
@@ -567,6 +591,34 @@ class Controller:
                     "control": (w2 - w1) * 1e3, "link": (w3 - w2) * 1e3}
         self._record(frame, res, out, latency_ms if sent else math.nan, stage_ms)
         self.core.background(self.clock.now())      # estimators, off the capture -> write path
+        self._watch_drift()
+
+    def _watch_drift(self) -> None:
+        """The online loop estimate against the plant file: a change of state is logged and
+        becomes the operator message (the file is never changed)."""
+        if self._drift is None:
+            return
+        est = self.core.loop_estimate()
+        if est is None:
+            return
+        e, converged = est
+        line = self._drift.update(e.camera_latency_s, e.servo_lag_s, converged, e.updates)
+        if line is not None:
+            (log.warning if self._drift.drift else log.info)("%s", line)
+            self.message = line
+
+    def loop_estimate_report(self) -> dict:
+        """The online estimate at the end of a run, for the sim report (JSON-able)."""
+        est = self.core.loop_estimate()
+        out: dict = {"plant_file": self.cfg.control.plant_file, "estimating": est is not None}
+        if est is not None:
+            e, converged = est
+            out.update(camera_latency_s=e.camera_latency_s, servo_lag_s=e.servo_lag_s,
+                       servo_natural_hz=e.servo_natural_hz, converged=converged,
+                       updates=e.updates, evaluations=e.evaluations)
+        out["plant_drift"] = self._drift.text if self._drift is not None and \
+            self._drift.drift else None
+        return out
 
     def _record(self, frame: Frame, res: TrackResult, out: ControlOutput, latency_ms: float,
                 stage_ms: dict) -> None:
@@ -730,6 +782,55 @@ class Controller:
         return CommandResult(True, f"gains {args['lambda0']:g}/{args['lambda_inf']:g}/"
                                    f"{args['slope']:g}")
 
+    def cmd_set_feedforward(self, args: dict) -> CommandResult:
+        """Live tuning of control.feedforward: the law's own values, the latency model of
+        the core's servo estimate, and the config the modes and clock sync read."""
+        ff = dataclasses.replace(self.cfg.control.feedforward, **args)
+        self.cfg = self.modes.cfg = replace_in(self.cfg, "control.feedforward", ff)
+        self.core.camera_latency_s = ff.camera_latency_s
+        self.core.servo.delay_s, self.core.servo.lag_s = ff.actuation_delay_s, ff.servo_lag_s
+        self.core.servo.set_response(ff.servo_natural_hz, ff.servo_damping)
+        if hasattr(self.core.law_impl, "set_params"):
+            self.core.law_impl.set_params(ff)
+        return CommandResult(True, "feedforward " + ", ".join(f"{k} {v:g}" for k, v in args.items()))
+
+    def cmd_set_pid(self, args: dict) -> CommandResult:
+        pid = dataclasses.replace(self.cfg.control.pid, **args)
+        self.cfg = self.modes.cfg = replace_in(self.cfg, "control.pid", pid)
+        if hasattr(self.core.law_impl, "pid"):
+            self.core.law_impl.pid = pid          # PidLaw reads it every frame
+        return CommandResult(True, "pid " + ", ".join(f"{k} {v:g}" for k, v in args.items()))
+
+    def cmd_jog(self, args: dict) -> CommandResult:
+        """Move one joint by hand: the lock and the mode are dropped (the operator sees the
+        gimbal is not holding), then a speed-limited move (as homing) ends in IDLE."""
+        self.modes.stop("jog")
+        start = self._move_to if (self._move_to is not None and self.state is State.HOME) \
+            else self.core.q_cmd
+        q = np.array(start, float)
+        q[args["joint"]] += math.radians(args["delta_deg"])
+        self.move_joints(q)
+        self.message = "jogging (not holding)"
+        return CommandResult(True, f"jog joint {args['joint']} by {args['delta_deg']:+g} deg "
+                                   f"(not holding)")
+
+    def law_params(self) -> dict:
+        """The active law's tunables, by config key (telemetry law_params); cached per
+        config and gains (the tuning commands replace self.cfg), not rebuilt per frame."""
+        key = (id(self.cfg), self.core.gains)
+        cached = getattr(self, "_law_params_cache", None)
+        if cached is not None and cached[0] == key:
+            return cached[1]
+        c = self.cfg.control
+        if self.core.law == "feedforward":
+            params = dataclasses.asdict(c.feedforward)
+        elif self.core.law == "pid":
+            params = dataclasses.asdict(c.pid)
+        else:
+            params = dict(zip(("lambda0", "lambda_inf", "slope"), self.core.gains))
+        self._law_params_cache = (key, params)
+        return params
+
     def cmd_enable(self, args: dict):
         if self.link is None or not self.link.connected:
             return CommandResult(False, "no serial link")
@@ -846,6 +947,12 @@ class Controller:
     def cmd_delete_view(self, args: dict) -> CommandResult:
         return self.modes.cmd_delete_view(args)
 
+    def cmd_set_attitude(self, args: dict) -> CommandResult:
+        return self.modes.cmd_set_attitude(args)
+
+    def cmd_set_follow(self, args: dict) -> CommandResult:
+        return self.modes.cmd_set_follow(args)
+
     # ------------------------------------------------------------------ telemetry
 
     def set_state(self, state: State, why: str) -> None:
@@ -893,14 +1000,27 @@ class Controller:
             q_dot_deg_s=tuple(np.degrees(o.q_dot_rad_s)) if o is not None else (0.0, 0.0, 0.0),
             joint_lower_deg=prev.joint_lower_deg, joint_upper_deg=prev.joint_upper_deg,
             at_limit=tuple(bool(x) for x in o.at_limit) if o is not None else (False,) * 3,
-            gains=self.core.gains, law=self.core.law, link=link,
+            gains=self.core.gains, law=self.core.law, law_params=self.law_params(), link=link,
             image_size=self.tracker.down.processing_size, points_px=pts, desired_px=des,
             preview=preview, message=self.message,
             loop_stall_max_ms=stall_max_ms, loop_stall_p99_ms=stall_p99_ms,
+            **self._estimate_telemetry(),
             **self.modes.telemetry(now, tuple(int(v) for v in self.source.size),
                                    self.tracker.down.to_processing))
         if self.notifier is not None:
             self.notifier.update(self._snap)
+
+    def _estimate_telemetry(self) -> dict:
+        est = self.core.loop_estimate()
+        if est is None:
+            return {}
+        e, converged = est
+        return {"est_camera_latency_ms": e.camera_latency_s * 1e3,
+                "est_servo_lag_ms": e.servo_lag_s * 1e3,
+                "est_servo_natural_hz": e.servo_natural_hz if e.servo_natural_hz is not None
+                else math.nan,
+                "est_converged": converged, "est_updates": e.updates,
+                "plant_drift": self._drift.text if self._drift is not None else ""}
 
     def _link_status(self) -> LinkStatus:
         if self.link is None:

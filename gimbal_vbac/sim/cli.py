@@ -11,7 +11,6 @@ import asyncio
 import json
 import math
 import os
-import subprocess
 import sys
 import tempfile
 from contextlib import asynccontextmanager
@@ -23,7 +22,9 @@ from ..errors import EXIT_OK, UsageError
 from ..fileio import atomic_write
 from ..logsetup import setup_logging
 from ..vocabulary import LAWS, MODES, MOTION_PROFILES
-from .closed_loop import make_world, sim_config, simulate
+from ..service.mavlink import mavlink_endpoint_arg
+from .closed_loop import PROGRESS_MIN_DURATION_S, make_world, sim_config, simulate
+from .harness import INJECT_KINDS, FaultPlan
 from .report import summary_text
 
 __all__ = ["add_cli", "cmd_sim"]
@@ -56,9 +57,26 @@ def _check_scenario_flags(args: argparse.Namespace, mode: str) -> None:
         raise UsageError("--slew-yaw-deg/--initial-offset-deg: not with --realtime")
 
 
+def _inject_arg(specs: list[str], cfg: Config):
+    """--inject: the fault plan, and the faults to report; one-line errors."""
+    if not specs:
+        return None, None
+    if cfg.sim.realtime:
+        raise UsageError("--inject: the virtual clock only (not with --realtime)")
+    try:
+        plan, injected = FaultPlan.parse(specs)
+    except ValueError as exc:
+        raise UsageError(f"--inject: {exc}") from None
+    for kind, t, dur in injected:
+        if t + dur > cfg.sim.duration_s:
+            raise UsageError(f"--inject: {kind}@{t:g}+{dur:g} ends after the run "
+                             f"({cfg.sim.duration_s:g} s)")
+    return plan, injected
+
+
 def cmd_sim(args: argparse.Namespace) -> int:
     cfg = load_config_for_cli(args.config)
-    setup_logging("WARNING" if args.quiet else cfg.logging.level)
+    level = "WARNING" if args.quiet else cfg.logging.level
     _check_output_paths(args)
     motion = _motion_arg(args.motion)
     if args.scene is not None and not Path(args.scene).is_file():
@@ -67,19 +85,50 @@ def cmd_sim(args: argparse.Namespace) -> int:
         raise UsageError("--tui: needs --realtime (the UI follows the wall clock)")
     if args.socket is not None:
         _check_socket_arg(args)
+    if args.mavlink is not None:
+        cfg = replace_in(cfg, "mavlink.endpoint", mavlink_endpoint_arg(args.mavlink))
+    ui = None
+    if args.tui:
+        # The UI first: it draws "starting…" while the world is built; the log goes where
+        # the UI is not (docs/ui.md, "The terminal belongs to the UI").
+        from ..tui.launch import UiProcess, log_while_ui_owns_terminal, take_early
+        ui = take_early("sim")          # started by cli.main before the imports, normally
+        if ui is None:
+            where = log_while_ui_owns_terminal(cfg, level)
+            sock = args.socket or os.path.join(tempfile.mkdtemp(prefix="gimbal-vbac-"),
+                                               "control.sock")
+            ui = UiProcess(sock, args.config, where)
+            ui.start()
+    else:
+        setup_logging(level)
+    try:
+        return _sim(args, cfg, motion, ui)
+    finally:
+        if ui is not None:
+            ui.stop()
+
+
+def _sim(args: argparse.Namespace, cfg: Config, motion: str | None, ui) -> int:
     cfg = sim_config(cfg, duration_s=args.duration, scene=args.scene,
                      motion=motion, seed=args.seed, law=args.law,
                      realtime=True if args.realtime else None, mode=args.mode)
     _check_scenario_flags(args, cfg.control.mode)
+    faults, injected = _inject_arg(args.inject, cfg)
     world = make_world(cfg)
-    server = _socket_server(cfg, args.config, args.socket, tui=args.tui) \
-        if (args.tui or args.socket) else None
+    server = _socket_server(cfg, args.config, args.socket, ui) \
+        if (ui is not None or args.socket) else None
+    # A progress line on a terminal for long virtual-clock runs (a real-time run is its own
+    # progress; a pipe or file gets only the summary).
+    progress = sys.stderr if (not cfg.sim.realtime and not args.quiet
+                              and cfg.sim.duration_s > PROGRESS_MIN_DURATION_S
+                              and sys.stderr.isatty()) else None
     from ..service.socket_server import ControlSocketError
     try:
         res = asyncio.run(simulate(cfg, record_dir=args.record, config_path=args.config,
                                    world=world, server=server,
                                    initial_offset_deg=args.initial_offset_deg,
-                                   slew_yaw_deg=args.slew_yaw_deg))
+                                   slew_yaw_deg=args.slew_yaw_deg, faults=faults,
+                                   injected=injected, progress=progress))
     except ControlSocketError as exc:       # raised before the run starts
         raise UsageError(f"--socket: {exc}") from None
     print(summary_text(res.report, res.wall_s))
@@ -127,31 +176,22 @@ def _check_socket_arg(args: argparse.Namespace) -> None:
         raise UsageError(f"--socket: {str(p)!r} exists and is not a socket")
 
 
-def _socket_server(cfg: Config, config_path: str, path: str | None, *, tui: bool):
-    """The control socket, at ``path`` (--socket) or in a temporary directory (--tui); with
-    --tui the UI runs in its own process (timing isolation) on it."""
+def _socket_server(cfg: Config, config_path: str, path: str | None, ui):
+    """The control socket, at ``path`` (--socket) or where the UI of --tui waits on it; the
+    UI runs in its own process (timing isolation) and ends with the run."""
     from ..service.socket_server import ControlServer
 
-    sock = path or os.path.join(tempfile.mkdtemp(prefix="gimbal-vbac-"), "control.sock")
+    sock = ui.args[ui.args.index("--socket") + 1] if ui is not None else path
     tcfg = replace_in(cfg, "telemetry.socket_path", sock).telemetry
 
     @asynccontextmanager
     async def serve(controller):
         async with ControlServer(controller, tcfg, config_path=config_path, command_config=cfg):
-            if not tui:
-                yield
-                return
-            proc = subprocess.Popen([sys.executable, "-m", "gimbal_vbac", "tui", "--socket", sock,
-                                     "--config", config_path])
             try:
                 yield
             finally:
-                if proc.poll() is None:
-                    proc.terminate()
-                    try:
-                        proc.wait(2.0)
-                    except subprocess.TimeoutExpired:
-                        proc.kill()
+                if ui is not None:
+                    ui.stop()
 
     return serve
 
@@ -184,7 +224,14 @@ def add_cli(sub) -> None:
     p.add_argument("--socket", metavar="PATH",
                    help="with --realtime: serve the control socket at PATH (docs/ui.md) for "
                         "other clients; with --tui the UI uses it too")
+    p.add_argument("--mavlink", metavar="ENDPOINT",
+                   help="MAVLink gimbal endpoint, a pymavlink connection string such as "
+                        "udpout:127.0.0.1:14550 (default mavlink.endpoint; docs/mavlink.md)")
     p.add_argument("--report", metavar="FILE.json", help="write the JSON report")
     p.add_argument("--record", metavar="DIR", help="write per-frame records (NPZ + JSON header)")
+    p.add_argument("--inject", action="append", metavar="KIND@T[+DUR]", default=[],
+                   help="inject a fault at T for DUR simulated seconds (repeatable; virtual "
+                        "clock only): " + ", ".join(INJECT_KINDS) + "; the report's "
+                        "'injected' says when each was noticed and recovered from")
     p.add_argument("--quiet", action="store_true", help="only warnings in the log")
     p.set_defaults(func=usage_guard(cmd_sim))
