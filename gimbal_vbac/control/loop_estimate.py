@@ -108,9 +108,11 @@ class LoopEstimator:
     def commanded(self, t_act_s: float, q_rad: np.ndarray, rate_rad_s: np.ndarray) -> None:
         """A setpoint reached the firmware at t_act_s (it extrapolates it at rate_rad_s)."""
         self._cmds.append((float(t_act_s), np.array(q_rad, float), np.array(rate_rad_s, float)))
-        # trimmed here too: while a mode drives, frames are not observed (a mode's q* is not
-        # the law's), but the controller still reports every write -- the history must not grow
-        self._trim(t_act_s)
+        # While a mode drives, frames are not observed (a mode's q* is not the law's) but the
+        # controller still reports every write: the history must not grow. The bound is looser
+        # than _trim's (a second more), so while frames are observed _trim alone decides.
+        while len(self._cmds) > 1 and self._cmds[1][0] < t_act_s - self.window_s - 1.2:
+            self._cmds.popleft()
 
     def _trim(self, t_now: float) -> None:
         horizon = t_now - self.window_s
