@@ -365,3 +365,15 @@ def test_reset_keeps_the_estimate_and_drops_the_history(primed, monkeypatch):
     primed.reset()
     assert primed.latency_s == pytest.approx(0.044) and primed.second_order
     assert primed.update(GRID, LEAD) is False and primed.evaluations == 2   # no data: no eval
+
+
+def test_command_history_stays_bounded_without_frames():
+    """A mode drives for ten minutes at 45 Hz: no frame is observed, every write reported.
+    The history keeps only the window plus a margin (it grew without bound before)."""
+    est = LoopEstimator(0.022, 0.02)
+    dt = 1.0 / 45
+    for k in range(45 * 600):
+        est.commanded(k * dt, np.zeros(3), np.zeros(3))
+    span = est._cmds[-1][0] - est._cmds[0][0]
+    assert span <= est.window_s + 1.2 + dt
+    assert len(est._cmds) <= (est.window_s + 1.2) / dt + 2
