@@ -44,7 +44,7 @@ control:
   gain: {lambda0: 6.0, lambda_inf: 3.0, slope: 40.0}
   depth_m: 2.0
   damping: 0.01
-  feedforward: {filter_hz: 5.0, latency_compensation: true, camera_latency_s: 0.022, actuation_delay_s: 0.010, servo_lag_s: 0.02, correction_gain: 60.0}
+  feedforward: {filter_hz: 5.0, latency_compensation: true, camera_latency_s: 0.022, actuation_delay_s: 0.010, servo_lag_s: 0.02, correction_gain: 40.0}
   pid: {kp: 6.0, ki: 4.0, kd: 0.05}
 
 kinematics:

@@ -288,17 +288,23 @@ class FeedForwardConfig:
     estimate_timing: bool = opt(True, "Estimate the camera latency and the servo lag online "
                                       "from the tracking residual, starting from the values "
                                       "above (docs/control.md).")
-    guard: bool = opt(True, "Back the prediction off (down to the proportional law) when the "
-                            "loop rings, and climb back when it is calm (docs/control.md).")
+    guard: bool = opt(True, "Choose the prediction level by the image error it measurably "
+                            "leaves: start at the rate level, try the full one while the "
+                            "timing estimate confirms the model, step down (for good) when "
+                            "the error diverges; false = always the full level "
+                            "(docs/control.md, Robustness).")
     servo_natural_hz: Optional[float] = opt(None, "Second-order servo response in the host's "
                                                   "model: natural frequency (with "
                                                   "servo_damping); null = the first-order "
                                                   "servo_lag_s.", unit="Hz", gt=0, le=200)
     servo_damping: float = opt(0.75, "Damping ratio of the second-order servo model.", gt=0,
                                le=5)
-    correction_gain: float = opt(60.0, "Rate at which the gap between the setpoint and the "
+    correction_gain: float = opt(40.0, "Rate at which the gap between the setpoint and the "
                                        "predicted disturbance-cancelling pose is closed "
-                                       "(the P law's lambda is not used by this law).",
+                                       "(the P law's lambda is not used by this law). 40: "
+                                       "no plant of the box worse than the P law; 60 was "
+                                       "0.34 deg on the nominal plant but lost the view on "
+                                       "3 of 11 box plants (docs/control.md, Robustness).",
                                  unit="1/s", gt=0, le=10000)
 
 

@@ -62,14 +62,17 @@ class TrialGuard:
     The incumbent's error is a running mean (INCUMBENT_TAU_S). After WAIT_S at an arm (doubled
     for a candidate each time it lost, up to WAIT_MAX_S) a candidate is tried for TRIAL_S (the
     first after a lock, the climb to the full level, for FIRST_TRIAL_S): one level more
-    aggressive, or the estimator's timing when it differs from the arm's by more than
+    aggressive (the full level only while the law says its timing is known: ``full_ok``),
+    or the estimator's timing when it differs from the arm's by more than
     MODEL_REL. It replaces the incumbent when its mean error is lower by MARGIN. Two
     emergencies, both only above EMERGENCY_FLOOR_RAD over FAST_TAU_S: a trial whose error
     exceeds TRIAL_RATIO times the incumbent's mean ends at once; an incumbent whose error
     exceeds DIVERGE_RATIO times its own best mean (since it became the incumbent), and
     DIVERGE_FLOOR_RAD, steps one level down -- a loop that diverges slowly drags its running
-    mean up with it, its best mean stays. (The hand's motion makes a good arm's error vary about 3x between calm and
-    hard seconds: DIVERGE_RATIO is above that.)
+    mean up with it, its best mean stays. (The hand's motion makes a good arm's error vary
+    about 3x between calm and hard seconds: DIVERGE_RATIO is above that.) After a step-down no
+    candidate is tried again (CLIMB_AFTER_DIVERGE): the plant has shown it does not carry the
+    level, and on the plant box a climb back was the likeliest way to lose the view.
     """
 
     INCUMBENT_TAU_S = 2.0
@@ -91,7 +94,13 @@ class TrialGuard:
         self.incumbent = Arm(level, model)
         self.arm = self.incumbent
         self._losses: dict[tuple, int] = {}
+        self.diverged = False             # an incumbent has diverged (and stepped down) since the start
         self.restart()
+
+    # After a diverging incumbent stepped down, no more trials: on the plant box (docs/control.md,
+    # "Robustness") every climb back (to the level that diverged, or a trial above the one
+    # that held) risked another blow-up, and a blow-up that outlasts RECOVER loses the view.
+    CLIMB_AFTER_DIVERGE = False
 
     def restart(self) -> None:
         """A new lock: measure afresh (the arm chosen so far stays)."""
@@ -112,8 +121,9 @@ class TrialGuard:
         return x if old is None else old + min(1.0, max(dt, 0.0) / tau) * (x - old)
 
     def step(self, t: float, err2: float, dt_s: float, gap: bool,
-             proposal: Optional[TimingModel]) -> Optional[tuple[Arm, str]]:
-        """A frame: the arm change to make (new arm, why), or None."""
+             proposal: Optional[TimingModel], full_ok: bool = True) -> Optional[tuple[Arm, str]]:
+        """A frame: the arm change to make (new arm, why), or None. ``full_ok``: the timing
+        is known well enough to try the full level (the law decides, from its estimator)."""
         if gap:                           # the catching up after missing frames: not judged
             self._fast = None
             return None
@@ -141,6 +151,7 @@ class TrialGuard:
                 why = (f"error {fast_deg:.2f} deg, {math.sqrt(self._fast / self._best):.1f}x "
                        f"its best: one level down")
                 self._lost(self.arm)
+                self.diverged = True
                 self.incumbent = self.arm = Arm(self.arm.level + 1, self.arm.model)
                 self._begin(t)
                 return self.arm, why
@@ -153,7 +164,7 @@ class TrialGuard:
             return None
         if not warm or self._inc is None:
             return None
-        cand = self._candidate(proposal)
+        cand = self._candidate(proposal, full_ok)
         if cand is None:
             return None
         wait = min(self.WAIT_S * 2 ** self._losses.get(cand.key, 0), self.WAIT_MAX_S)
@@ -166,10 +177,12 @@ class TrialGuard:
     def _lost(self, arm: Arm) -> None:
         self._losses[arm.key] = self._losses.get(arm.key, 0) + 1
 
-    def _candidate(self, proposal: Optional[TimingModel]) -> Optional[Arm]:
+    def _candidate(self, proposal: Optional[TimingModel], full_ok: bool) -> Optional[Arm]:
+        if self.diverged and not self.CLIMB_AFTER_DIVERGE:
+            return None
         inc = self.incumbent
         options = []
-        if inc.level > 0:
+        if inc.level > 1 or (inc.level == 1 and full_ok):
             options.append(Arm(inc.level - 1, inc.model))
         if proposal is not None and proposal.differs(inc.model, self.MODEL_REL):
             options.append(Arm(inc.level, proposal))

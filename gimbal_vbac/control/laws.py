@@ -138,6 +138,7 @@ class FeedforwardLaw:
     LEVELS = (("full", 1.0, 1.0, 1.0), ("rate", 0.0, 0.0, 1.0), ("none", 0.0, 0.0, 0.0),
               ("proportional", 0.0, 0.0, 0.0))
     FULL, RATE, NONE, PROPORTIONAL = range(4)
+    START_LEVEL = RATE           # with the guard on: where a new law starts (then it tries up)
     ESTIMATE_PERIOD_S = 0.25
     MAX_EVENTS = 200
     GAP_S = 0.1                  # a longer gap between frames restarts the q* fit
@@ -153,7 +154,7 @@ class FeedforwardLaw:
         self.estimator = LoopEstimator(ff.camera_latency_s, ff.servo_lag_s)
         self.config_model = TimingModel(ff.camera_latency_s, ff.servo_lag_s, ff.servo_natural_hz,
                                         ff.servo_damping)
-        self.guard = TrialGuard(self.RATE if ff.guard else self.FULL, self.config_model)
+        self.guard = TrialGuard(self.START_LEVEL if ff.guard else self.FULL, self.config_model)
         self.guard_events: list[tuple[float, str, str, str]] = []   # (t, from, to, why)
         self.guard_event_count = 0
         self._t_estimate = -math.inf
@@ -253,15 +254,37 @@ class FeedforwardLaw:
         self._t_estimate = t_now_s
         self.estimator.update(core.servo.period_grid, core.servo.lead_s)
 
+    # Trials of the estimator's timing at the running level: measured on the plant box they
+    # lost the view more often than they won (docs/control.md, "Robustness"); the estimate
+    # only decides whether the full level may be tried (FULL_BAND), and is published.
+    TRY_ESTIMATED_TIMING = False
+
     def _proposal(self) -> Optional["TimingModel"]:
         est = self.estimator
-        if not self.estimate_timing or est.updates == 0:
+        if not self.TRY_ESTIMATED_TIMING or not self.estimate_timing or est.updates == 0:
             return None
         return TimingModel(est.latency_s, est.lag_s, est.natural_hz, est.DAMPING)
 
+    # The full level extrapolates with the acceleration over the whole horizon: measured on
+    # the plant box (docs/control.md, "Robustness") it diverges on resonant servos and far
+    # from the modelled timing, where the rate level holds on every plant. It is tried only
+    # while the estimator confirms a first-order servo within this factor of the config's
+    # latency and lag (or, with the estimate off, on the config's word).
+    FULL_BAND = 1.5
+
+    def _full_ok(self) -> bool:
+        est = self.estimator
+        if not self.estimate_timing:
+            return True
+        if not est.converged or est.natural_hz is not None:
+            return False
+        cfg = self.config_model
+        return all(1.0 / self.FULL_BAND <= a / b <= self.FULL_BAND
+                   for a, b in ((est.latency_s, cfg.latency_s), (est.lag_s, cfg.lag_s)))
+
     def _supervise(self, core, t: float, err2: float, dt_s: float, gap: bool) -> None:
         before = self.guard.arm
-        change = self.guard.step(t, err2, dt_s, gap, self._proposal())
+        change = self.guard.step(t, err2, dt_s, gap, self._proposal(), self._full_ok())
         if change is None:
             return
         arm, why = change

@@ -26,9 +26,15 @@ CAM_LAT = 0.022
 PROC = 0.002
 
 
-def run_loop(law, base_rate_rad_s, t_end=4.0, lam=6.0, seed=0, sine_hz=None, grid=True):
+def run_loop(law, base_rate_rad_s, t_end=4.0, lam=6.0, seed=0, sine_hz=None, grid=True,
+             guard=False):
+    """The bare core on a plant that is its model. ``guard=False``: the feedforward law at its
+    full level throughout (what these tests measure); with the guard it starts at the rate
+    level and tries the full one only once the timing estimate confirms the model, which
+    needs the controller's background estimation (not run here)."""
     cfg = load_config(SIM_CONFIG)
     cfg = replace_in(cfg, "control.law", law)
+    cfg = replace_in(cfg, "control.feedforward.guard", guard)
     cfg = replace_in(cfg, "control.gain", type(cfg.control.gain)(lam, lam, 0.0))
     core = ControlCore(cfg)
     L = cfg.kinematics.wrist_offset_m
@@ -115,6 +121,17 @@ def test_feedforward_removes_constant_rate_lag():
     # omega/lambda = 3.3 deg for the proportional law.
     assert ss_f.max() < 0.06, ss_f.max()
     assert ss_f.mean() < 0.02 * steady(t, e_p).mean()
+
+
+def test_guard_without_a_timing_estimate_stays_at_the_rate_level():
+    """With the guard and no confirmed timing the law keeps the rate level: no extrapolated
+    rate to the firmware, so a constant base rate leaves the firmware period's lag (0.54 deg
+    mean at 20 deg/s), a sixth of the proportional law's omega/lambda (3.3 deg)."""
+    w = math.radians(20.0)
+    t, e_p = run_loop("proportional", w)
+    t2, e_g = run_loop("feedforward", w, guard=True)
+    ss_g, ss_p = steady(t2, e_g), steady(t, e_p)
+    assert 0.1 < ss_g.mean() < 0.2 * ss_p.mean(), (ss_g.mean(), ss_p.mean())
 
 
 def test_feedforward_tracks_sine_within_a_degree():

@@ -17,7 +17,7 @@ CONFIG = TimingModel(0.022, 0.020)
 RIGHT = TimingModel(0.060, 0.030)          # the plant's true timing, unknown to the config
 
 
-def run(guard, error_deg_of, t_end, t0=0.0, proposal=None, gaps=()):
+def run(guard, error_deg_of, t_end, t0=0.0, proposal=None, gaps=(), full_ok=True):
     """Feed ``error_deg_of(arm, t)`` (deg) each frame; return the (t, arm, why) changes."""
     changes = []
     t = t0
@@ -25,7 +25,7 @@ def run(guard, error_deg_of, t_end, t0=0.0, proposal=None, gaps=()):
         t += DT
         gap = any(a <= t < b for a, b in gaps)
         e = math.radians(error_deg_of(guard.arm, t))
-        change = guard.step(t, e * e, DT, gap, proposal)
+        change = guard.step(t, e * e, DT, gap, proposal, full_ok)
         if change is not None:
             changes.append((t, change[0], change[1]))
     return changes
@@ -85,6 +85,32 @@ def test_an_incumbent_that_diverges_slowly_steps_down_its_mean_does_not_hide_it(
     assert arm == Arm(RATE, CONFIG) and "one level down" in why
     # the error passes max(6 x 0.3, 3) = 3 deg at t = 6.35 s; the fast mean lags ~0.15 s
     assert 6.3 < t < 6.8, t
+
+
+def test_after_a_divergence_nothing_is_tried_again():
+    """The rate level diverges at 3 s and steps down to none; the full level would leave less
+    error, but once the plant has shown a divergence the guard stays (CLIMB_AFTER_DIVERGE)."""
+    def err(arm, t):
+        if arm.level == RATE:
+            return 0.5 + max(0.0, t - 3.0) * 4.0
+        return {FULL: 0.2, NONE: 1.5, PROP: 4.0}[arm.level]
+
+    g = TrialGuard(RATE, CONFIG)
+    g.WAIT_S = 100.0                           # no trial before the divergence
+    changes = run(g, err, 4.0)
+    assert [c[1] for c in changes] == [Arm(NONE, CONFIG)] and g.diverged
+    g.WAIT_S = TrialGuard.WAIT_S
+    assert run(g, err, 30.0, t0=4.0) == [] and g.incumbent == Arm(NONE, CONFIG)
+    g.restart()                                # a new lock keeps it
+    assert run(g, err, 40.0, t0=30.0) == []
+
+
+def test_the_full_level_is_tried_only_when_the_law_says_its_timing_is_known():
+    errors = by_level({FULL: 0.3, RATE: 0.8, NONE: 1.5, PROP: 4.0})
+    g = TrialGuard(RATE, CONFIG)
+    assert run(g, errors, 10.0, full_ok=False) == [] and g.incumbent == Arm(RATE, CONFIG)
+    run(g, errors, 14.0, t0=10.0, full_ok=True)
+    assert g.incumbent == Arm(FULL, CONFIG)
 
 
 def test_an_ordinary_swing_of_the_error_is_not_a_divergence():
