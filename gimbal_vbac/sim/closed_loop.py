@@ -239,7 +239,6 @@ def _ground_truth_hook(world: SimWorld, plant, truth: PointingErrorLog, scenario
                        cfg: Config, joints: list):
     """The controller's frame_hook: the true camera orientation at each frame's exposure,
     into the pointing-error log (from the first lock) and the mode scenario."""
-    q_home = np.radians(cfg.kinematics.home_deg)
     dct = cfg.control.mode == "dct"
 
     def hook(frame, res, rec) -> None:
