@@ -217,11 +217,35 @@ def test_udev_parser_rejects_bad_lines(tmp_path):
             parse_rules(bad)
 
 
+def _udev_parse_messages(rules_dir: Path) -> str:
+    """udev's own rule parser on the files in ``rules_dir``, for udev < 254 (no `udevadm
+    verify`): `udevadm test` reads every rules directory, so the files are bind-mounted on
+    /run/udev/rules.d in a private mount namespace (root; nothing on the system changes).
+    Returns its log: each problem is a line ``/run/udev/rules.d/FILE:LINE message``."""
+    script = ("mkdir -p /run/udev/rules.d && mount --bind \"$0\" /run/udev/rules.d && "
+              "udevadm test --action=add /sys/class/tty/tty0")
+    proc = subprocess.run(["unshare", "-m", "sh", "-c", script, str(rules_dir)],
+                          capture_output=True, text=True, timeout=120)
+    return proc.stdout + proc.stderr
+
+
 @pytest.mark.skipif(shutil.which("udevadm") is None, reason="udevadm not installed")
-def test_udevadm_verify():
+def test_udevadm_verify(tmp_path):
     probe = subprocess.run(["udevadm", "verify", "--help"], capture_output=True, timeout=60)
-    if probe.returncode != 0:
-        pytest.skip("udevadm has no 'verify' command (systemd < 254)")
-    proc = subprocess.run(["udevadm", "verify", str(RULES)], capture_output=True, text=True,
-                          timeout=60)
-    assert proc.returncode == 0, proc.stdout + proc.stderr
+    if probe.returncode == 0:
+        proc = subprocess.run(["udevadm", "verify", str(RULES)], capture_output=True, text=True,
+                              timeout=60)
+        assert proc.returncode == 0, proc.stdout + proc.stderr
+        return
+    # udev 252 (Debian 12): its parser through `udevadm test`, held to a broken copy first
+    good, bad = tmp_path / "good", tmp_path / "bad"
+    good.mkdir(), bad.mkdir()
+    shutil.copy(RULES, good / RULES.name)
+    (bad / RULES.name).write_text(RULES.read_text() + 'SUBSYSTEM=="tty", BOGUSKEY="x"\n')
+    log_bad = _udev_parse_messages(bad)
+    assert f"Reading rules file: /run/udev/rules.d/{RULES.name}" in log_bad, log_bad[-2000:]
+    assert f"/run/udev/rules.d/{RULES.name}:" in log_bad and "BOGUSKEY" in log_bad, log_bad[-2000:]
+    log_good = _udev_parse_messages(good)
+    assert f"Reading rules file: /run/udev/rules.d/{RULES.name}" in log_good
+    problems = [ln for ln in log_good.splitlines() if ln.startswith(f"/run/udev/rules.d/{RULES.name}:")]
+    assert problems == [], problems
