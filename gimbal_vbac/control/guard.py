@@ -80,6 +80,11 @@ class TrialGuard:
     WARMUP_S = 0.5
     FIRST_TRIAL_S = 1.0
     TRIAL_S = 2.0
+    # A trial's first frames were exposed, or their setpoints written, before it began (the
+    # loop's latency, ~50-70 ms): they are the previous arm's and are not judged. (Judged,
+    # a peak of the previous arm's error ended the first trial on the nominal plant after
+    # one frame, doubling the wait before the next.)
+    TRIAL_SETTLE_S = 0.1
     WAIT_S = 1.0
     WAIT_MAX_S = 60.0
     MARGIN = 0.1
@@ -129,8 +134,10 @@ class TrialGuard:
             return None
         if self._t0 is None:
             self._t0 = t
-        self._fast = self._ema(self._fast, err2, dt_s, self.FAST_TAU_S)
         trial = self.arm != self.incumbent
+        if trial and t - self._t0 < self.TRIAL_SETTLE_S:
+            return None
+        self._fast = self._ema(self._fast, err2, dt_s, self.FAST_TAU_S)
         # (the first half second of an arm is the fit converging, no baseline yet)
         warm = t - self._t0 >= self.WARMUP_S
         if trial:

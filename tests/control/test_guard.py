@@ -68,9 +68,27 @@ def test_a_trial_that_blows_up_ends_at_once():
     changes = run(g, by_level({FULL: 5.0, RATE: 0.5, NONE: 1.0, PROP: 4.0}), 1.5)
     (t_try, _, _), (t_back, arm, why) = changes[:2]
     assert arm == Arm(RATE, CONFIG) and why.startswith("back: error")
-    # 5 deg against 0.5 passes 3x within a few frames of the fast mean (0.15 s), far short
-    # of the trial's second
-    assert t_back - t_try < 0.1
+    # 5 deg against 0.5 passes 3x within a few frames of the fast mean (0.15 s) once the
+    # trial's own frames arrive (TRIAL_SETTLE_S), far short of the trial's second
+    assert TrialGuard.TRIAL_SETTLE_S < t_back - t_try < TrialGuard.TRIAL_SETTLE_S + 0.05
+
+
+def test_the_previous_arms_frames_do_not_end_a_trial():
+    """The frames in flight when a trial begins show the old arm's error: a peak of 4 deg in
+    them (against a 0.5 deg mean) is not the trial's, which then leaves less error and wins."""
+    t_start = []
+
+    def err(arm, t):
+        if arm.level == FULL:
+            if not t_start:
+                t_start.append(t)
+            return 4.0 if t - t_start[0] < 0.08 else 0.2
+        return {RATE: 0.5, NONE: 1.0, PROP: 4.0}[arm.level]
+
+    g = TrialGuard(RATE, CONFIG)
+    changes = run(g, err, 3.0)
+    assert [c[1] for c in changes] == [Arm(FULL, CONFIG), Arm(FULL, CONFIG)], changes
+    assert changes[1][2].startswith("kept") and g.incumbent == Arm(FULL, CONFIG)
 
 
 def test_an_incumbent_that_diverges_slowly_steps_down_its_mean_does_not_hide_it():
