@@ -120,7 +120,11 @@ class FreezeDetector:
         t0, q0, c0 = m[0]
         if t_s - t0 >= self.window_s:
             moved = float(np.max(np.abs(m[-1][1] - q0)))
-            shift = float(np.hypot(*(m[-1][2] - c0)))
+            # the centroid's largest excursion from the window's start over every frame of
+            # the window: a live hold loop's centroid can come back to within 0.05 px of where
+            # it was 0.2 s ago by chance (seen after a host stall on the handheld base), a
+            # repeated buffer's stays put on every frame
+            shift = max(math.hypot(c[0] - c0[0], c[1] - c0[1]) for _, _, c in m)
             if moved > self.min_motion_rad and shift < self.still_px:
                 self.reason = (f"the image did not move ({shift:.2f} px) while the servos moved "
                                f"{math.degrees(moved):.1f} deg in {t_s - t0:.2f} s")
