@@ -513,6 +513,11 @@ class DctConfig:
 class ModesConfig:
     """Options of the control modes (control.mode); docs/modes.md."""
 
+    correction_gain: float = opt(60.0, "Rate at which a mode's setpoint closes the gap to its "
+                                       "plan plus the predicted disturbance (the hold law's is "
+                                       "control.feedforward.correction_gain). 60: a 40 deg "
+                                       "slew on the handheld base arrives with its plan "
+                                       "(40: 13 % late).", unit="1/s", gt=0, le=10000)
     centre: CentreConfig = opt(CentreConfig, "Target centring.")
     slew: SlewConfig = opt(SlewConfig, "Planned slews to saved views.")
     views: ViewsConfig = opt(ViewsConfig, "Saved views.")

@@ -29,6 +29,9 @@ import threading
 
 import numpy as np
 
+# run from a source checkout without installing, as the other tools do
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
 from gimbal_vbac.cliargs import load_config_or_exit, positive_float
 from gimbal_vbac.config import SIM_CONFIG, replace_in
 from gimbal_vbac.service.socket_client import ControlClient

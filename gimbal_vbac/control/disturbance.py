@@ -256,7 +256,9 @@ class PlanFollower:
 
     def __init__(self, cfg: Config, vmax_rad_s: Sequence[float]):
         ff = cfg.control.feedforward
-        self.correction_gain = float(ff.correction_gain)
+        # the modes' own gain (modes.correction_gain): a plan needs the faster close, the
+        # hold law's lower gain is for plants it does not know (docs/control.md, Robustness)
+        self.correction_gain = float(cfg.modes.correction_gain)
         self.fit = DisturbanceFit(ff.filter_hz)
         self.vmax = [float(v) for v in vmax_rad_s]
         # one firmware tick (0.5 us of pulse, PROTOCOL.md section 3) as a joint angle, rad

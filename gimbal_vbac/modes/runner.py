@@ -164,10 +164,13 @@ class ModeRunner:
         law = core.law_impl
         accel_f = rate_f = horizon_f = 1.0
         levels = getattr(law, "LEVELS", None)
-        if levels is not None:
-            # the level the hold law's guard has measured best on this plant (it judges the
-            # law's own q*; a mode's q* from a target's few features is noisier): a mode
-            # does not predict harder than the hold law found safe
+        guard = getattr(law, "guard", None)
+        if levels is not None and guard is not None and guard.diverged:
+            # the hold law's guard has seen this plant diverge and stepped down for good: a
+            # mode does not predict harder than the level the guard found safe. Otherwise
+            # the full prediction (a plan moves the view on purpose; the guard's own climb
+            # from the rate level judges the hold law's q*, not a mode's, whose q* from a
+            # target's few features is noisier).
             _, accel_f, rate_f, horizon_f = levels[law.level]
         horizon = horizon_f * ((now - t_exp) + ff.actuation_delay_s + core.servo.equivalent_lag_s) \
             if ff.latency_compensation else 0.0

@@ -66,7 +66,8 @@ def test_a_feedforward_gain_changed_in_a_running_sim_changes_the_law_output():
     assert diff > 0.05, diff
     # telemetry carries the law's tunables for the Gains screen
     snap: Telemetry = seen0[0][2]
-    assert snap.law == "feedforward" and snap.law_params["correction_gain"] == 60.0
+    shipped = load_config(SIM_CONFIG).control.feedforward.correction_gain
+    assert snap.law == "feedforward" and snap.law_params["correction_gain"] == shipped
     assert set(snap.law_params) == {f.name for f in dataclasses.fields(FeedForwardConfig)}
     assert {"filter_hz", "latency_compensation", "camera_latency_s", "actuation_delay_s",
             "transport_delay_s", "servo_lag_s", "correction_gain"} <= set(snap.law_params)

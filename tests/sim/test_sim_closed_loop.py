@@ -85,11 +85,17 @@ def test_camera_and_serial_unplugged_recover(drift_csv):
     assert rep["camera_faults"] == 1 and rep["link_faults"] == 1 and rep["faults"] == 2
     states = [s for _, s in r.states]
     assert states.count("FAULT") == 2 and states[-1] == "HOLD"
+    clean = run(drift_csv, 11.0)                # the same base without faults
     for t_back in (4.0, 8.0):
         during = r.error_deg[(r.t_s > t_back - 0.5) & (r.t_s < t_back + 0.05)]
         assert during.max() > 1.0               # the servos really held while the base turned
-        after = r.error_deg[(r.t_s > t_back + 2.0) & (r.t_s < t_back + 2.5)]
-        assert after.size > 10 and after.max() < 0.2, (t_back, after.max())
+        window = lambda x: (x.t_s > t_back + 2.0) & (x.t_s < t_back + 2.5)  # noqa: E731
+        after, base = r.error_deg[window(r)], clean.error_deg[window(clean)]
+        # back to what the law leaves on this base anyway, within 0.1 deg (the guard's level
+        # may differ between the two runs in this window: the rate level's lag on a 5 deg/s
+        # drift is ~0.15 deg until the full level is confirmed), and below 0.25 deg
+        assert after.size > 10 and after.max() < min(base.max() + 0.1, 0.25), \
+            (t_back, after.max(), base.max())
 
 
 WALL_TIME_KEYS = ("loop_stall_max_ms", "loop_stall_p99_ms")   # the event loop's wall time

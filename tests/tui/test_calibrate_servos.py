@@ -132,14 +132,18 @@ async def test_sweep_reaches_both_marks_and_ends_at_the_centre(config_file):
         await pilot.click("#sweep")
         t0 = time.monotonic()
         while "sweep done" not in screen.status_text and time.monotonic() - t0 < 10:
-            seen.append(fw.pulses_us[2])
+            seen.append((time.monotonic(), fw.pulses_us[2]))
             await pilot.pause(0.01)
         assert "roll: sweep done, at the centre 1500 us" == screen.status_text
-        assert min(seen) == 1400.0 and max(seen) == 1600.0
+        pulses = [p for _, p in seen]
+        assert min(pulses) == 1400.0 and max(pulses) == 1600.0
         assert fw.pulses_us[2] == 1500.0
-        # slewed, not jumped: at most 300 us/s in 20 ms periods (6 us a period)
-        steps = [abs(b - a) for a, b in zip(seen, seen[1:])]
-        assert max(steps) <= 6.0 + 1e-9
+        # slewed, not jumped: at most 300 us/s in 20 ms periods (6 us a period). Sampled on
+        # the wall clock every ~10 ms, a loaded machine may sample a period late: the bound
+        # is the rate over the time between samples, plus one period's step.
+        for (ta, a), (tb, b) in zip(seen, seen[1:]):
+            assert abs(b - a) <= 300.0 * (tb - ta) + 6.0 + 1e-9, (ta, a, tb, b)
+        assert max(abs(b - a) for a, b in zip(pulses, pulses[1:])) < 50.0   # never a jump
 
 
 async def test_reached_from_the_operator_ui(config_file):
