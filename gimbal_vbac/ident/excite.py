@@ -27,7 +27,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-__all__ = ["Setpoint", "JointPlan", "plan_joint", "CHIRP_SPEED_DEG_S", "TICKS_PER_US"]
+__all__ = ["Setpoint", "ExcitationPlan", "plan_joint", "CHIRP_SPEED_DEG_S", "TICKS_PER_US"]
 
 TICKS_PER_US = 2                 # firmware ticks per microsecond of pulse (PROTOCOL.md §3)
 CHIRP_SPEED_DEG_S = 100.0        # the chirp's speed limit: the tracker follows 100 deg/s easily
@@ -51,7 +51,7 @@ class Setpoint:
 
 
 @dataclass(frozen=True)
-class JointPlan:
+class ExcitationPlan:
     setpoints: tuple[Setpoint, ...]
     periods: int                 # length of the plan (the last setpoint's hold included)
     step_ticks: int              # the staircase's step, ticks
@@ -60,7 +60,7 @@ class JointPlan:
         return self.periods * period_s
 
 
-def plan_joint(amplitude_deg: float, us_per_deg: float, period_s: float) -> JointPlan:
+def plan_joint(amplitude_deg: float, us_per_deg: float, period_s: float) -> ExcitationPlan:
     """The schedule of one joint for amplitude A (deg of the config's scale)."""
     a = max(1, round(amplitude_deg * us_per_deg * TICKS_PER_US))      # A in ticks
     s = max(1, round(a / 2))                                          # the staircase step
@@ -104,4 +104,4 @@ def plan_joint(amplitude_deg: float, us_per_deg: float, period_s: float) -> Join
         ticks = round(fade * amp_deg * us_per_deg * TICKS_PER_US * math.sin(phi))
         put(ticks, 1, "chirp")
     put(0, RETURN_HOLD, "return")
-    return JointPlan(tuple(out), n, s)
+    return ExcitationPlan(tuple(out), n, s)

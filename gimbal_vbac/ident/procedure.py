@@ -41,7 +41,7 @@ from ..link.ports import LinkError
 from ..link.serial_link import SerialLink
 from ..link.units import pulse_us_to_angle, servo_arrays
 from ..vision.tracker import FeatureTracker, LockError
-from .excite import TICKS_PER_US, JointPlan, plan_joint
+from .excite import TICKS_PER_US, ExcitationPlan, plan_joint
 from .fit import LEAD_S, FitError, JointFit, JointRecord, fit_joint
 from .measure import JointProjector
 from .plant_file import JOINT_ROLES, PLANT_FILE_VERSION, PlantFile, ServoFit, ServosFit
@@ -297,7 +297,7 @@ class Identifier:
 
     # ------------------------------------------------------------------ one joint
 
-    async def _excite(self, j: int, plan: JointPlan, left_s: float) -> JointRecord:
+    async def _excite(self, j: int, plan: ExcitationPlan, left_s: float) -> JointRecord:
         name = JOINT_ROLES[j]
         writes: list[tuple[float, int, str, bool]] = []
         state = {"done": False}

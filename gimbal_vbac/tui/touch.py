@@ -41,7 +41,7 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 __all__ = ["ContactTracker", "TouchMapping", "TouchInput", "TouchSource", "EvdevSource",
-           "find_touch_device", "calibrate", "CalibrationError", "parse_evtest", "touch_wanted",
+           "find_touch_device", "calibrate", "TouchCalibrationError", "parse_evtest", "touch_wanted",
            "EV_SYN", "EV_KEY", "EV_ABS", "SYN_REPORT", "BTN_TOUCH", "ABS_X", "ABS_Y",
            "ABS_MT_SLOT", "ABS_MT_POSITION_X", "ABS_MT_POSITION_Y", "ABS_MT_TRACKING_ID"]
 
@@ -347,7 +347,7 @@ def mapping_for(source: TouchSource, ui: UiConfig) -> TouchMapping:
 # --------------------------------------------------------------------------------------------
 
 
-class CalibrationError(ValueError):
+class TouchCalibrationError(ValueError):
     """The four taps do not describe the screen (one line for the operator)."""
 
 
@@ -362,7 +362,7 @@ def calibrate(taps: list[tuple[float, float]], targets: list[tuple[float, float]
     slope is a mirror. The range is that line extrapolated to the screen's edges.
     """
     if len(taps) != len(targets) or len(taps) < 3:
-        raise CalibrationError(f"expected at least 3 taps, got {len(taps)}")
+        raise TouchCalibrationError(f"expected at least 3 taps, got {len(taps)}")
     span_x = max(abs(device_x[1] - device_x[0]), 1e-9)
     span_y = max(abs(device_y[1] - device_y[0]), 1e-9)
 
@@ -371,7 +371,7 @@ def calibrate(taps: list[tuple[float, float]], targets: list[tuple[float, float]
         mf, mr = sum(f) / n, sum(raw) / n
         sff = sum((a - mf) ** 2 for a in f)
         if sff <= 0:
-            raise CalibrationError("the targets do not span the screen")
+            raise TouchCalibrationError("the targets do not span the screen")
         slope = sum((a - mf) * (b - mr) for a, b in zip(f, raw)) / sff
         resid = max(abs(b - (mr + slope * (a - mf))) for a, b in zip(f, raw))
         return mr - slope * mf, slope, resid
@@ -388,10 +388,10 @@ def calibrate(taps: list[tuple[float, float]], targets: list[tuple[float, float]
     (a_v, b_v, e_v), span_v = (fit(sy, rx), span_x) if swap else (fit(sy, ry), span_y)
     for name, b, e, span in (("left-right", b_u, e_u, span_u), ("top-bottom", b_v, e_v, span_v)):
         if abs(b) < 0.2 * span:
-            raise CalibrationError(f"the taps barely move {name} (the panel reported "
+            raise TouchCalibrationError(f"the taps barely move {name} (the panel reported "
                                    f"{abs(b):.0f} of {span:.0f} units); tap each target")
         if e > 0.1 * abs(b):
-            raise CalibrationError(f"the taps do not line up {name} (off by {e:.0f} units); "
+            raise TouchCalibrationError(f"the taps do not line up {name} (off by {e:.0f} units); "
                                    f"tap the centre of each target")
     lo_u, hi_u = sorted((a_u, a_u + b_u))
     lo_v, hi_v = sorted((a_v, a_v + b_v))

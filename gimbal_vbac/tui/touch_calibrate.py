@@ -19,7 +19,7 @@ from textual.widgets import Button, Static
 
 from ..config import ConfigError, TouchTransformConfig, UiConfig
 from .config_edit import save_section
-from .touch import CalibrationError, Contact, TouchMapping, calibrate
+from .touch import TouchCalibrationError, Contact, TouchMapping, calibrate
 from .widgets import TouchButton
 
 if TYPE_CHECKING:
@@ -112,7 +112,7 @@ class TouchCalibrationScreen(Screen):
         try:
             transform, rng = calibrate(self.taps, targets, touch.source.x_range,
                                        touch.source.y_range)
-        except CalibrationError as exc:
+        except TouchCalibrationError as exc:
             self._say(f"Calibration failed: {exc}. Retry?", True)
             self.query_one("#cal-save").display = False
             return

@@ -202,7 +202,7 @@ def test_calibration_finds_the_swap_the_mirror_and_the_range():
 ])
 def test_calibration_refuses_taps_that_are_not_the_corners(taps, fragment):
     _c, targets, _t = corner_taps("ads7846")
-    with pytest.raises(t.CalibrationError, match=fragment):
+    with pytest.raises(t.TouchCalibrationError, match=fragment):
         t.calibrate(taps, targets, (0, 4095), (0, 4095))
 
 
