@@ -92,6 +92,14 @@ def test_pitchyaw_targets_ack_rate_and_attitude(capsys):
     assert 9.0 <= rate_boot <= 11.0 and 9.0 <= rate_arrival <= 11.0, (rate_boot, rate_arrival)
     gaps = np.diff(boot)
     assert gaps.max() < 0.15, gaps.max()           # no burst and silence averaging to 10 Hz
+    # the other periodic messages (docs/mavlink.md): HEARTBEAT 1 Hz, MANAGER_STATUS 5 Hz
+    # (plus one after each change of control: counted from arrival spacing, not totals)
+    for name, hz in (("HEARTBEAT", 1.0), ("GIMBAL_MANAGER_STATUS", 5.0)):
+        t = np.array([t for t, mm in gcs.of_type(name)
+                      if name != "HEARTBEAT" or mm.get_srcComponent() == 154])
+        assert t.size >= 3, (name, t)
+        spacing = np.median(np.diff(t))
+        assert 0.9 / hz <= spacing <= 1.1 / hz, (name, spacing)
     # the attitude reaches the command: first time it stays within 0.5 deg
     t0, planned = out["t_cmd"], out["planned_s"]
     err = np.array([np.hypot(*(_euler_deg(m)[:2] - (15.0, -20.0))) for _, m in att])
