@@ -103,7 +103,6 @@ class FeedforwardLaw:
     def __init__(self, cfg: Config):
         ff = cfg.control.feedforward
         self.filter_hz = ff.filter_hz
-        self.disturbance.filter_hz = ff.filter_hz
         self.latency_compensation = ff.latency_compensation
         self.actuation_delay_s = ff.actuation_delay_s
         self.correction_gain = ff.correction_gain
@@ -125,6 +124,7 @@ class FeedforwardLaw:
         estimator's window follows filter_hz from the next frame on; a new timing model from
         the operator becomes the guard's arm (and the estimator's starting point)."""
         self.filter_hz = ff.filter_hz
+        self.disturbance.filter_hz = ff.filter_hz
         self.latency_compensation = ff.latency_compensation
         self.actuation_delay_s = ff.actuation_delay_s
         self.correction_gain = ff.correction_gain

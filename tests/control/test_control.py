@@ -123,6 +123,26 @@ def test_feedforward_removes_constant_rate_lag():
     assert ss_f.mean() < 0.02 * steady(t, e_p).mean()
 
 
+def test_feedforward_set_params_moves_the_fit_window():
+    """set_params' filter_hz sets the disturbance fit's window, 1 / (2 filter_hz) s: at 45
+    fps, 5 Hz keeps the 5 newest samples (0.1 s: 4.5 periods), 1 Hz the last 0.5 s (23)."""
+    from dataclasses import replace
+    cfg = replace_in(load_config(SIM_CONFIG), "control.law", "feedforward")
+    law = ControlCore(cfg).law_impl
+    assert law.disturbance.filter_hz == cfg.control.feedforward.filter_hz == 5.0
+
+    def window_after_one_second():
+        law.disturbance.reset(np.zeros(3))
+        for k in range(46):
+            law.disturbance.update(np.full(3, 1e-3 * k), k / 45.0)
+        return len(law.disturbance.window)
+
+    assert window_after_one_second() == 5
+    law.set_params(replace(cfg.control.feedforward, filter_hz=1.0))
+    assert law.disturbance.filter_hz == 1.0
+    assert window_after_one_second() == 23
+
+
 def test_guard_without_a_timing_estimate_stays_at_the_rate_level():
     """With the guard and no confirmed timing the law keeps the rate level: no extrapolated
     rate to the firmware, so a constant base rate leaves the firmware period's lag (0.54 deg
