@@ -32,9 +32,9 @@ from typing import Optional, Sequence
 import numpy as np
 
 from ..config import Config
-from .ibvs import inv_spd_small
 
-__all__ = ["SampleWindow", "DisturbanceFit", "predict_setpoint", "LoopTiming", "PlanFollower"]
+__all__ = ["SampleWindow", "DisturbanceFit", "fit_polynomial", "predict_setpoint", "LoopTiming",
+           "PlanFollower"]
 
 
 class SampleWindow:
@@ -124,37 +124,35 @@ class DisturbanceFit:
             self.accel[:] = 0.0
             return None
         order = 2 if n >= 5 else 1
-        A = np.empty((n, order + 1))                          # columns 1, tau, tau^2
-        A[:, 0] = 1.0
-        np.subtract(hist.t, t_s, out=A[:, 1])
-        if order == 2:
-            np.multiply(A[:, 1], A[:, 1], out=A[:, 2])
-        Q = hist.q                                            # (n, dim)
-        # Normal equations: a 2x2/3x3 inverse, reused for the standard errors below (cheaper
-        # than lstsq's SVD; the window's tau spread keeps A^T A well conditioned).
-        AtA_inv = inv_spd_small(A.T @ A)
-        coef = AtA_inv @ (A.T @ Q)                            # (order + 1, dim)
-        # Shrink the derivatives by their significance: at rest they are pure measurement
-        # noise, and extrapolating noise over the ~55 ms horizon is what makes cheap servos
-        # jitter. A derivative b with standard error se is scaled by b^2 / (b^2 + 4 se^2):
-        # ~1 while the hand moves, ~0 when it holds still. The noise variance comes from the
-        # fit residuals, smoothed over frames (a 5-sample window alone is too few).
+        value, rate, c2, var_c1, var_c2, rss, r2_last = fit_polynomial(
+            hist.t.tolist(), hist.q.tolist(), self.t_s, order)
         dof = n - (order + 1)
         resid2 = None
+        var = None if self.var is None else self.var.tolist()
         if dof > 0:
-            resid = Q - A @ coef
-            var = np.square(resid).sum(0) / dof
-            self.var = var if self.var is None else 0.9 * self.var + 0.1 * var
-            resid2 = float(resid[-1] @ resid[-1]) / self.dim
-        if self.var is not None:
-            se2 = AtA_inv.diagonal()[1:, None] * self.var     # per derivative and component
-            b2 = coef[1:] * coef[1:]
-            coef[1:] *= b2 / (b2 + 4.0 * se2 + 1e-30)
-        self.value = coef[0]
-        self.rate = coef[1]
+            fresh = [v / dof for v in rss]
+            var = fresh if var is None else [0.9 * v + 0.1 * f for v, f in zip(var, fresh)]
+            self.var = np.array(var)
+            resid2 = r2_last / self.dim
+        if var is not None:
+            # Shrink the derivatives by their significance: at rest they are pure
+            # measurement noise, and extrapolating noise over the ~55 ms horizon is what
+            # makes cheap servos jitter. A derivative b with standard error se is scaled by
+            # b^2 / (b^2 + 4 se^2): ~1 while the hand moves, ~0 when it holds still. The
+            # noise variance comes from the fit residuals, smoothed over frames (a 5-sample
+            # window alone is too few). On floats: 3 components (see fit_polynomial).
+            for j, v in enumerate(var):
+                b = rate[j]
+                b2 = b * b
+                rate[j] = b * (b2 / (b2 + 4.0 * (var_c1 * v) + 1e-30))
+                b = c2[j]
+                b2 = b * b
+                c2[j] = b * (b2 / (b2 + 4.0 * (var_c2 * v) + 1e-30))
+        self.value = np.array(value)
+        self.rate = np.array(rate)
         # (A cubic was tried: its extrapolation over the ~55 ms horizon amplifies the servo
         # ripple in q* enough to destabilise the loop; the quadratic is the measured best.)
-        self.accel = 2.0 * coef[2] if order == 2 else np.zeros(self.dim)
+        self.accel = np.array([2.0 * c for c in c2])            # d^2/dt^2 of c2 tau^2
         return resid2
 
     def predict(self, t_s: float) -> np.ndarray:
@@ -176,6 +174,95 @@ class DisturbanceFit:
         self.accel = other.accel.copy()
         self.var = None if other.var is None else other.var.copy()
         self.t_s = other.t_s
+
+
+def fit_polynomial(t_s: Sequence[float], rows: Sequence[Sequence[float]], t0_s: float,
+                   order: int) -> tuple[list, list, list, float, float, list, float]:
+    """Least-squares polynomial of order 1 or 2 in tau = t - t0_s through the samples, per
+    component, on Python floats (the fit of :meth:`DisturbanceFit.update`).
+
+    t_s: the sample times (n,) (s), n >= order + 1 and not all equal; rows: the samples, n
+    sequences of dim floats; t0_s: where the polynomial is expanded (the newest time).
+    Returns (c0, c1, c2, var_c1, var_c2, rss, r2_last): the coefficients of 1, tau, tau^2 per
+    component (lists of dim floats; c2 zeros for order 1), the diagonal entries [1, 1] and
+    [2, 2] of (A^T A)^-1 (the variances of c1 and c2 per unit noise; var_c2 0 for order 1),
+    the residual sum of squares per component and the newest sample's (last row's) squared
+    residual summed over the components.
+
+    Why by hand, and how: at 5 samples x 3 components numpy's per-call cost (1-3 us) was
+    most of the fit (~25 calls a frame). And instead of the normal equations in the
+    monomials 1, tau, tau^2 (tau in [-0.1, 0] s: nearly collinear, their 3x3 normal matrix
+    cost up to 7 of the 16 digits of c2), the fit is made in the polynomials orthogonal
+    over the window's own times: 1, u = tau - mean(tau), p2 = u^2 - g u - a with g = sum u^3
+    / sum u^2, a = sum u^2 / n. Each coefficient is then one projection, d = sum p (q - mean
+    q) / sum p^2, and the monomial coefficients at tau = 0 (u0 = -mean tau) follow: c2 = d2,
+    c1 = d1 + d2 (2 u0 - g), c0 = mean q + d1 u0 + d2 p2(u0); the projections are
+    uncorrelated, so var_c1 = 1 / sum u^2 + (2 u0 - g)^2 / sum p2^2 and var_c2 = 1 / sum
+    p2^2. tests/control/test_disturbance.py holds this to an exact rational least-squares
+    fit and to the former numpy normal equations.
+    """
+    n = len(t_s)
+    dim = len(rows[0])
+    tau = [t - t0_s for t in t_s]
+    m = 0.0
+    for v in tau:
+        m += v
+    m /= n
+    us = [v - m for v in tau]
+    suu = 0.0
+    suuu = 0.0
+    for u in us:
+        u2 = u * u
+        suu += u2
+        suuu += u2 * u
+    u0 = -m
+    var_c1 = 1.0 / suu
+    var_c2 = 0.0
+    if order == 2:
+        g = suuu / suu
+        a = suu / n
+        p2 = [u * u - g * u - a for u in us]
+        spp = 0.0
+        for p in p2:
+            spp += p * p
+        k1 = 2.0 * u0 - g                                    # d p2 / du at u0
+        p2_0 = u0 * u0 - g * u0 - a
+        var_c1 += k1 * k1 / spp
+        var_c2 = 1.0 / spp
+    c0, c1, c2, rss = [0.0] * dim, [0.0] * dim, [0.0] * dim, [0.0] * dim
+    r2_last = 0.0
+    for j in range(dim):
+        col = [row[j] for row in rows]
+        qm = 0.0
+        for q in col:
+            qm += q
+        qm /= n
+        dq = [q - qm for q in col]                           # centred: no cancellation
+        su = 0.0
+        for u, d in zip(us, dq):
+            su += u * d
+        d1 = su / suu
+        r2 = 0.0
+        if order == 2:
+            sp = 0.0
+            for p, d in zip(p2, dq):
+                sp += p * d
+            d2 = sp / spp
+            for u, p, d in zip(us, p2, dq):
+                r = d - d1 * u - d2 * p
+                r2 += r * r
+            c0[j] = qm + d1 * u0 + d2 * p2_0
+            c1[j] = d1 + d2 * k1
+            c2[j] = d2
+        else:
+            for u, d in zip(us, dq):
+                r = d - d1 * u
+                r2 += r * r
+            c0[j] = qm + d1 * u0
+            c1[j] = d1
+        rss[j] = r2
+        r2_last += r * r                                     # r: the last row's residual
+    return c0, c1, c2, var_c1, var_c2, rss, r2_last
 
 
 def predict_setpoint(q_prev: Sequence[float], rate_prev: Sequence[float],
