@@ -143,7 +143,7 @@ class ControlCore:
     def gauss_newton_step(self, s: np.ndarray, s_star: np.ndarray, q_rad: np.ndarray) -> np.ndarray:
         """J^+ e (rad) for J = L_hat cVe eJe(q), without forming J (ibvs.damped_ls_step)."""
         M = self.wrist.cVe @ ee_jacobian_floats(*q_rad.tolist(), self.wrist.L_m)
-        if self._ls_work.shape[0] != s.shape[0]:
+        if self._ls_work.n != s.shape[0]:
             self._ls_work = ls_workspace(s.shape[0])
         return damped_ls_step(s, s_star, self.interaction, 1.0 / self.depth_m, M,
                               self.damping, self._ls_work)

@@ -229,12 +229,65 @@ def _monomial_map(inv_z: float) -> np.ndarray:
     return T
 
 
-def ls_workspace(n: int) -> np.ndarray:
-    """Scratch for :func:`damped_ls_step` with N points: (8, N), row 0 the constant 1 (rows,
-    not columns: each monomial is written contiguously)."""
-    X = np.empty((8, n))
-    X[0] = 1.0
-    return X
+@functools.lru_cache(maxsize=8)
+def _augmented_map(inv_z: float) -> np.ndarray:
+    """T_aug (2, 8, 7): D_k = T_aug[k] @ [[M, 0], [0, 1]] (8, 4) is [[C_k, 0], [0, e_k]]
+    with C_x, C_y the blocks of :func:`_monomial_map` and e_k picking the error column of
+    that row kind, so that D_k^T H D_k holds C_k^T G C_k and C_k^T B^T e_k at once
+    (:func:`damped_ls_step`). Read-only, cached per depth."""
+    T = _monomial_map(inv_z)
+    Ta = np.zeros((2, 8, 7))
+    Ta[0, :6, :6], Ta[1, :6, :6] = T[:6], T[6:]
+    Ta[0, 6, 6] = Ta[1, 7, 6] = 1.0
+    Ta.flags.writeable = False
+    return Ta
+
+
+def _choice_map(choice: str) -> np.ndarray:
+    """(8, 13): the workspace's rows [1 | x y x* y* | xx xy yx yy x*x* x*y* y*x* y*y*]
+    (s = (x, y), s* = (x*, y*)) -> [1, b_x, b_y, b_xy, b_xx, b_yy, e_x, e_y]: the monomials of
+    the interaction ``choice`` ("mean": their average over s and s*) and e = s - s*. Each
+    output is one column, or the exact half of the sum of two (0.5 is a power of two), so
+    the product forms them as the elementwise expressions would, bit for bit."""
+    L = np.zeros((13, 8))
+    L[0, 0] = 1.0
+    cur = {1: 1, 2: 2, 6: 3, 5: 4, 8: 5}      # b index -> the workspace column (current)
+    des = {3: 1, 4: 2, 10: 3, 9: 4, 12: 5}     # (desired)
+    w = {"current": (1.0, 0.0), "desired": (0.0, 1.0), "mean": (0.5, 0.5)}[choice]
+    for col, b in cur.items():
+        L[col, b] += w[0]
+    for col, b in des.items():
+        L[col, b] += w[1]
+    L[1, 6], L[3, 6] = 1.0, -1.0                # e_x = x - x*
+    L[2, 7], L[4, 7] = 1.0, -1.0                # e_y = y - y*
+    L = np.ascontiguousarray(L.T)
+    L.flags.writeable = False
+    return L
+
+
+_CHOICE_MAPS = {c: _choice_map(c) for c in INTERACTION_CHOICES}
+
+
+class LsWorkspace:
+    """Scratch of :func:`damped_ls_step` for N points, reused across frames: the points and
+    their pairwise products in one (13, N) buffer, row 0 the constant 1 (rows, not columns:
+    numpy's loops run along the N points, not along 2-long inner axes), and the augmented
+    [[M, 0], [0, 1]] (7, 4)."""
+
+    def __init__(self, n: int):
+        self.n = n
+        self.Z = np.empty((13, n))
+        self.Z[0] = 1.0
+        self.pts = self.Z[1:5]                               # x y x* y*
+        self.pairs = self.pts.reshape(2, 2, n)               # [[x, y], [x*, y*]]
+        self.prods = self.Z[5:13].reshape(2, 2, 2, n)        # their outer products
+        self.M = np.zeros((7, 4))
+        self.M[6, 3] = 1.0
+
+
+def ls_workspace(n: int) -> LsWorkspace:
+    """Scratch for :func:`damped_ls_step` with N points."""
+    return LsWorkspace(n)
 
 
 def inv_spd_small(A: np.ndarray) -> np.ndarray:
@@ -254,7 +307,7 @@ def inv_spd_small(A: np.ndarray) -> np.ndarray:
 
 
 def damped_ls_step(s: np.ndarray, s_star: np.ndarray, choice: str, inv_z: float,
-                    M: np.ndarray, mu: float, work: np.ndarray | None = None) -> np.ndarray:
+                    M: np.ndarray, mu: float, work: LsWorkspace | None = None) -> np.ndarray:
     """(L_hat M)^+ e, damped, without forming L_hat or J (no input checks), (3,).
 
     The per-frame product of the control laws: J^+ e for J = L_hat(choice) M, M = cVe eJe
@@ -263,35 +316,34 @@ def damped_ls_step(s: np.ndarray, s_star: np.ndarray, choice: str, inv_z: float,
 
     Why by hand: each interaction row is linear in the six monomials b = (1, x, y, xy, x^2,
     y^2) of its point (the mean choice averages b over s and s*), so J's x rows are B Cx and
-    its y rows B Cy, [Cx; Cy] = T M (:func:`_monomial_map`). J^T J and J^T e then follow
-    from one (6, N) x (N, 8) product, B^T [B ex ey], and a few 12 x 3 ones, instead of
-    filling the (2N, 6) L_hat column by column, multiplying it out and inverting: about a
-    third of the Python-level calls (the cost at these sizes), 60 -> 20 us a frame here.
+    its y rows B Cy, [Cx; Cy] = T M (:func:`_monomial_map`). With W = [B e_x e_y] (N, 8),
+    H = W^T W holds G = B^T B and B^T e; J^T J = sum_k C_k^T G C_k and J^T e = sum_k
+    C_k^T B^T e_k then come from D_k^T H D_k (:func:`_augmented_map`), and the damped 3x3
+    system is solved by cofactors on floats. At these sizes the cost is the number of
+    Python-level numpy calls, not flops: W is one product of the workspace's points and
+    pairwise products with a constant map (:func:`_choice_map`), ~12 calls a frame in all.
+    Filling L_hat column by column, multiplying it out and inverting took ~60 (58 us at
+    N = 100 in a fast period of the dev VM); the previous form of this function, B row by
+    row and J^T J, J^T e and the inverse as separate products, ~28 (20 us then). Measured
+    interleaved with that previous form in one process: 60 -> 32 us at N = 100 (the VM
+    loaded, ~2x slower than its fast period).
     ``work``: optional workspace from :func:`ls_workspace` (N), reused across frames.
     """
     n = s.shape[0]
-    X = work if work is not None and work.shape == (8, n) else ls_workspace(n)
-    st, sdt = s.T, s_star.T                              # (2, N) views
-    if choice == "mean":
-        np.add(st, sdt, out=X[1:3])
-        np.multiply(st[0], st[1], out=X[3])
-        X[3] += sdt[0] * sdt[1]
-        np.multiply(st, st, out=X[4:6])
-        X[4:6] += sdt * sdt
-        X[1:6] *= 0.5
-    else:
-        pts = st if choice == "current" else sdt
-        X[1:3] = pts
-        np.multiply(pts[0], pts[1], out=X[3])
-        np.multiply(pts, pts, out=X[4:6])
-    np.subtract(st, sdt, out=X[6:8])
-    P = X[:6] @ X.T                                      # (6, 8): B^T B | B^T ex | B^T ey
-    C = _monomial_map(inv_z) @ M                         # (12, 3): [Cx; Cy]
-    # J^T J = Cx^T G Cx + Cy^T G Cy and J^T e = Cx^T B^T ex + Cy^T B^T ey, G = B^T B
-    JtJ = C.T @ (P[:, :6] @ C.reshape(2, 6, 3)).reshape(12, 3)
-    Jte = C.T @ P[:, 6:8].T.reshape(12)
+    wk = work if work is not None and work.n == n else LsWorkspace(n)
+    np.concatenate((s.T, s_star.T), out=wk.pts)
+    np.multiply(wk.pairs[:, :, None], wk.pairs[:, None, :], out=wk.prods)
+    W = _CHOICE_MAPS[choice] @ wk.Z                          # (8, N): [B e_x e_y]^T
+    H = W @ W.T                                              # (8, 8)
+    wk.M[:6, :3] = M
+    D = _augmented_map(inv_z) @ wk.M                         # (2, 8, 4)
+    F = np.matmul(D.transpose(0, 2, 1), H @ D).tolist()      # (2, 4, 4)
+    (a0, b0, c0, g0), (_, d0, e0, h0), (_, _, f0, i0), _ = F[0]
+    (a1, b1, c1, g1), (_, d1, e1, h1), (_, _, f1, i1), _ = F[1]
+    a, b, c, d, e, f = a0 + a1, b0 + b1, c0 + c1, d0 + d1, e0 + e1, f0 + f1   # J^T J
+    g, h, i = g0 + g1, h0 + h1, i0 + i1                                         # J^T e
     mu2 = mu * mu
-    if mu == 0.0 or mu2 < _MIN_RELATIVE_DAMPING_SQ * float(JtJ.trace()):
+    if mu == 0.0 or mu2 < _MIN_RELATIVE_DAMPING_SQ * (a + d + f):
         # (nearly) undamped: the normal equations would lose digits; the SVD form instead
         pts = s if choice == "current" else s_star
         L = _interaction_into(pts, inv_z, np.empty((2 * n, 6)))
@@ -299,8 +351,15 @@ def damped_ls_step(s: np.ndarray, s_star: np.ndarray, choice: str, inv_z: float,
             L += _interaction_into(s, inv_z, np.empty((2 * n, 6)))
             L *= 0.5
         return _damped_pinv(L @ M, mu) @ (s - s_star).reshape(-1)
-    JtJ.flat[::4] += mu2
-    return inv_spd_small(JtJ) @ Jte
+    a += mu2
+    d += mu2
+    f += mu2
+    # the damped 3x3 SPD system by cofactors (as inv_spd_small, on the upper triangle)
+    c00, c01, c02 = d * f - e * e, c * e - b * f, b * e - c * d
+    c11, c12, c22 = a * f - c * c, b * c - a * e, a * d - b * b
+    det = a * c00 + b * c01 + c * c02
+    return np.array([(c00 * g + c01 * h + c02 * i) / det, (c01 * g + c11 * h + c12 * i) / det,
+                     (c02 * g + c12 * h + c22 * i) / det])
 
 
 # --------------------------------------------------------------------------- gain

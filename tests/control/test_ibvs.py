@@ -149,6 +149,60 @@ def test_damped_ls_step_equals_explicit_pinv_times_error(choice):
                                        atol=1e-12 * np.abs(expected).max())
 
 
+def _former_damped_ls_step(s, s_star, choice, inv_z, M, mu):
+    """damped_ls_step as it was before the (13, N) workspace (git 8cfe40a): the monomials B
+    (6, N) row by row, P = B^T [B ex ey], J^T J and J^T e from [Cx; Cy] = T M, the damped
+    3x3 inverse by cofactors (the SVD branch is shared code and left out)."""
+    n = s.shape[0]
+    X = np.empty((8, n))
+    X[0] = 1.0
+    st, sdt = s.T, s_star.T
+    if choice == "mean":
+        np.add(st, sdt, out=X[1:3])
+        np.multiply(st[0], st[1], out=X[3])
+        X[3] += sdt[0] * sdt[1]
+        np.multiply(st, st, out=X[4:6])
+        X[4:6] += sdt * sdt
+        X[1:6] *= 0.5
+    else:
+        pts = st if choice == "current" else sdt
+        X[1:3] = pts
+        np.multiply(pts[0], pts[1], out=X[3])
+        np.multiply(pts, pts, out=X[4:6])
+    np.subtract(st, sdt, out=X[6:8])
+    P = X[:6] @ X.T
+    T = np.zeros((12, 6))
+    T[0, 0], T[0, 4], T[1, 2], T[2, 5], T[3, 3], T[4, 4] = -inv_z, -1.0, inv_z, 1.0, 1.0, -1.0
+    T[6, 1], T[6, 3], T[7, 5], T[8, 2], T[9, 4], T[11, 3] = -inv_z, 1.0, -1.0, inv_z, -1.0, 1.0
+    C = T @ M
+    JtJ = C.T @ (P[:, :6] @ C.reshape(2, 6, 3)).reshape(12, 3)
+    Jte = C.T @ P[:, 6:8].T.reshape(12)
+    JtJ.flat[::4] += mu * mu
+    return inv_spd_small(JtJ) @ Jte
+
+
+@pytest.mark.parametrize("choice", ["current", "desired", "mean"])
+def test_damped_ls_step_equals_its_former_form(choice):
+    """The workspace form (one product for [B e], one Gram, D_k^T H D_k, floats for the 3x3
+    solve) against the former one kept above, on random poses, mounts, depths, dampings and
+    point counts: equal to 1e-12 relative (normwise)."""
+    rng = np.random.default_rng(7 + len(choice))
+    for _ in range(200):
+        n = int(rng.integers(3, 250))
+        s = rng.uniform(-0.6, 0.6, (n, 2))
+        s_star = s + rng.normal(0.0, 0.05, (n, 2))
+        q = np.array([rng.uniform(-1.5, 1.5), rng.uniform(0.2, 2.9), rng.uniform(-1.5, 1.5)])
+        cVe = velocity_twist(homogeneous(rpy_deg_to_matrix(*rng.uniform(-180, 180, 3)),
+                                         rng.normal(0.0, 0.05, 3)))
+        M = cVe @ ee_jacobian(q, 0.03)
+        z = rng.uniform(0.5, 5.0)
+        mu = float(rng.choice([1e-3, 0.01, 0.1, 1.0]))
+        expected = _former_damped_ls_step(s, s_star, choice, 1.0 / z, M, mu)
+        got = damped_ls_step(s, s_star, choice, 1.0 / z, M, mu, ls_workspace(n))
+        np.testing.assert_allclose(got, expected, rtol=1e-12,
+                                   atol=1e-12 * np.abs(expected).max())
+
+
 def test_inv_spd_small_matches_numpy():
     rng = np.random.default_rng(2)
     for n in (2, 3):
