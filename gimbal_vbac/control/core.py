@@ -19,7 +19,8 @@ import math
 import numpy as np
 
 from ..config import Config
-from .ibvs import AdaptiveGain, damped_ls_step, integrate_setpoint_unchecked, ls_workspace
+from .ibvs import (AdaptiveGain, damped_ls_step, integrate_setpoint_floats,
+                   integrate_setpoint_unchecked, ls_workspace)
 from .kinematics import ee_jacobian_floats
 from .laws import Law, make_law
 from .output import ControlOutput
@@ -47,6 +48,8 @@ class ControlCore:
         # per joint as Python floats for the laws' scalar tails
         self.tick_list = np.radians([0.5 / s.us_per_deg for s in cfg.servos]).tolist()
         self.max_speed_list = self.wrist.max_speed_rad_s.tolist()
+        self.lower_list = self.wrist.lower_rad.tolist()
+        self.upper_list = self.wrist.upper_rad.tolist()
         self.servo = ServoEstimate(self.wrist.home_rad, 0.0, delay_s=c.feedforward.actuation_delay_s,
                                    lag_s=c.feedforward.servo_lag_s,
                                    natural_hz=c.feedforward.servo_natural_hz,
@@ -135,14 +138,16 @@ class ControlCore:
         # a step).
         e = (s - s_star).reshape(-1)
         t_exp = t_capture_s - self.camera_latency_s
-        self.servo.advance(t_now_s)
+        self.servo.advance_to(t_now_s)
         return self.law_impl.step(self, s, s_star, e, t_exp, t_now_s, dt_s)
 
     # ---------------------------------------------------------------- for the laws
 
-    def gauss_newton_step(self, s: np.ndarray, s_star: np.ndarray, q_rad: np.ndarray) -> np.ndarray:
-        """J^+ e (rad) for J = L_hat cVe eJe(q), without forming J (ibvs.damped_ls_step)."""
-        M = self.wrist.cVe @ ee_jacobian_floats(*q_rad.tolist(), self.wrist.L_m)
+    def gauss_newton_step(self, s: np.ndarray, s_star: np.ndarray, q_rad) -> np.ndarray:
+        """J^+ e (rad) for J = L_hat cVe eJe(q), without forming J (ibvs.damped_ls_step).
+        q_rad: (3,) array or 3 floats."""
+        q1, q2, q3 = q_rad.tolist() if isinstance(q_rad, np.ndarray) else q_rad
+        M = self.wrist.cVe @ ee_jacobian_floats(q1, q2, q3, self.wrist.L_m)
         if self._ls_work.n != s.shape[0]:
             self._ls_work = ls_workspace(s.shape[0])
         return damped_ls_step(s, s_star, self.interaction, 1.0 / self.depth_m, M,
@@ -153,6 +158,20 @@ class ControlCore:
         w = self.wrist
         return integrate_setpoint_unchecked(self.q_cmd, q_dot_rad_s, dt_s, w.lower_rad,
                                             w.upper_rad, w.max_speed_rad_s)
+
+    def integrate_floats(self, q_dot_rad_s: list, dt_s: float) -> tuple[list, list]:
+        """:meth:`integrate` on lists of 3 floats (ibvs.integrate_setpoint_floats)."""
+        return integrate_setpoint_floats(self.q_cmd.tolist(), q_dot_rad_s, dt_s, self.lower_list,
+                                         self.upper_list, self.max_speed_list)
+
+    def commit_floats(self, q_new: list, q_dot: list, q_rate: list, at_limit: list,
+                      gain: float, error_norm: float, horizon_s: float) -> ControlOutput:
+        """:meth:`commit` from lists of 3 floats (and bools): the arrays built once here."""
+        q_rate = [0.0 if lim else r for r, lim in zip(q_rate, at_limit)]
+        self.q_cmd = np.array(q_new)
+        self.q_rate = np.array(q_rate)
+        return ControlOutput(np.array(q_new), np.array(q_dot), np.array(q_rate),
+                             np.array(at_limit), float(gain), error_norm, horizon_s)
 
     def commit(self, q_new: np.ndarray, q_dot: np.ndarray, q_rate: np.ndarray,
                at_limit: np.ndarray, gain: float, error_norm: float,

@@ -109,8 +109,8 @@ class DisturbanceFit:
         """Fit afresh from the next sample on (the noise estimate is kept)."""
         self.window = SampleWindow(self.dim)
 
-    def update(self, x: np.ndarray, t_s: float) -> Optional[float]:
-        """Add the sample x (dim,) at t_s and refit. Returns the squared residual of this
+    def update(self, x, t_s: float) -> Optional[float]:
+        """Add the sample x (dim,) (an array or dim floats) at t_s and refit. Returns the squared residual of this
         sample per component (the hold law's guard watches it), None while the window has no
         spare degree of freedom."""
         hist = self.window
@@ -119,7 +119,7 @@ class DisturbanceFit:
         self.t_s = float(t_s)
         n = len(hist)
         if n < 3:
-            self.value = x.copy()
+            self.value = np.array(x, dtype=float)
             self.rate[:] = 0.0
             self.accel[:] = 0.0
             return None

@@ -533,6 +533,19 @@ def integrate_setpoint_unchecked(q, qd, dt, lo, hi, vmax) -> tuple[np.ndarray, n
     return q_new, at_limit
 
 
+def integrate_setpoint_floats(q: list, qd: list, dt: float, lo: list, hi: list,
+                              vmax: list) -> tuple[list, list]:
+    """integrate_setpoint_unchecked on lists of 3 floats (the feed-forward law's per-frame
+    case): the same operations in the same order, so the same bits, without ~8 numpy calls
+    on 3-vectors (1-3 us each)."""
+    scale = max(abs(qd[0]) / vmax[0], abs(qd[1]) / vmax[1], abs(qd[2]) / vmax[2])
+    if scale > 1.0:
+        qd = [qd[0] / scale, qd[1] / scale, qd[2] / scale]
+    q_new = [min(max(q[j] + qd[j] * dt, lo[j]), hi[j]) for j in range(3)]
+    at_limit = [q_new[j] <= lo[j] or q_new[j] >= hi[j] for j in range(3)]
+    return q_new, at_limit
+
+
 # --------------------------------------------------------------------------- simulation
 
 

@@ -157,7 +157,9 @@ class FeedforwardLaw:
         if self._apply_pending:
             self._apply_pending = False
             self.guard.arm.model.apply(core)
-        q_exp = core.servo.at(t_exp)                      # joints when the image was exposed
+        # (3-vectors on Python floats from here on: numpy's per-call cost, 1-3 us, is more
+        # than their arithmetic; the arrays are built once, in commit_floats)
+        q_exp = core.servo.at_floats(t_exp)               # joints when the image was exposed
         dq_ls = core.gauss_newton_step(s, s_star, q_exp)
         lam = core.gain._value(float(np.abs(e).max()))
         if self.estimate_timing:
@@ -165,7 +167,8 @@ class FeedforwardLaw:
         # q* = the joint angles that would have cancelled the error at exposure time. It
         # moves only with the disturbance (our own motion cancels out through q_exp), so
         # its rate is q_dot* = -J^+ e_t, e_t = e_dot - J q_dot_servo (docs/control.md).
-        q_star = q_exp - dq_ls
+        d0, d1, d2 = dq_ls.tolist()
+        q_star = [q_exp[0] - d0, q_exp[1] - d1, q_exp[2] - d2]
         gap = self._t_last is not None and t_exp - self._t_last > self.GAP_S
         if gap:
             # frames were missing (dropped, stale, a stalled host): q* jumped meanwhile with
@@ -173,14 +176,15 @@ class FeedforwardLaw:
             self.disturbance.clear()
             self._t_last = None
         if self.guard_enabled:
-            self._supervise(core, t_exp, float(dq_ls @ dq_ls), dt_s, gap)
+            self._supervise(core, t_exp, d0 * d0 + d1 * d1 + d2 * d2, dt_s, gap)
         self._update_disturbance(q_star, t_exp)
         self._t_last = t_exp
+        error_norm = math.sqrt(float(e @ e))
         if self.level == self.PROPORTIONAL:        # the guard's last resort
-            q_dot = -lam * dq_ls
-            q_new, at_limit = core.integrate(q_dot, dt_s)
-            return core.commit(q_new, q_dot, np.zeros(3), at_limit, lam, math.sqrt(float(e @ e)),
-                               0.0)
+            q_dot = [-lam * d0, -lam * d1, -lam * d2]
+            q_new, at_limit = core.integrate_floats(q_dot, dt_s)
+            return core.commit_floats(q_new, q_dot, [0.0, 0.0, 0.0], at_limit, lam, error_norm,
+                                      0.0)
         _, accel_factor, rate_factor, horizon_factor = self.LEVELS[self.level]
         # Predict q* to when this setpoint acts: exposure -> now (camera and measured
         # pipeline latency) -> actuation (transport and half a servo period), led by the
@@ -190,10 +194,10 @@ class FeedforwardLaw:
                                     + core.servo.equivalent_lag_s) \
             if self.latency_compensation else 0.0
         targets, rates = self._targets(core, horizon, dt_s, accel_factor, rate_factor)
-        q_dot = (np.array(targets) - core.q_cmd) / dt_s
-        q_new, at_limit = core.integrate(q_dot, dt_s)
-        return core.commit(q_new, q_dot, np.array(rates), at_limit, lam,
-                           math.sqrt(float(e @ e)), horizon)
+        q_cmd = core.q_cmd.tolist()
+        q_dot = [(targets[j] - q_cmd[j]) / dt_s for j in range(3)]
+        q_new, at_limit = core.integrate_floats(q_dot, dt_s)
+        return core.commit_floats(q_new, q_dot, rates, at_limit, lam, error_norm, horizon)
 
     # ------------------------------------------------------------------ robustness
 

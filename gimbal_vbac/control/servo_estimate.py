@@ -131,9 +131,9 @@ class ServoEstimate:
     def _held_target(self, t_p: float) -> tuple:
         """Target of the pulse starting at t_p: the latest setpoint received by t_p - lead_s
         (when the firmware computes it), extrapolated to t_p (capped)."""
-        t_act, q_c, rate, _ = self._cmds[self._active_index(t_p - self.lead_s + 1e-9)]
+        t_act, q_c, (r0, r1, r2), _ = self._cmds[self._active_index(t_p - self.lead_s + 1e-9)]
         dt = min(max(t_p - t_act, 0.0), self.cap_s)
-        return tuple(qc + r * dt for qc, r in zip(q_c, rate))
+        return (q_c[0] + r0 * dt, q_c[1] + r1 * dt, q_c[2] + r2 * dt)
 
     def _active_index(self, t: float) -> int:
         """Index of the latest command active at ``t`` (0 if none is yet). Searched from the
@@ -149,30 +149,38 @@ class ServoEstimate:
             return self._propagate_held(q, t, t_end)
         return self._propagate_continuous(q, t, t_end)
 
+    # The propagation below is written out per joint (3 of them): a generator or zip per
+    # segment cost more than the arithmetic (a frame's advance + at, with the law's float
+    # queries: 14.2 -> 6.7 us, 16.3 -> 7.7 us with the period grid, measured interleaved
+    # with the zip form in one process).
+
     def _propagate_held(self, q: tuple, t: float, t_end: float) -> tuple:
         t0, period = self._grid
         tau = self.lag_s
         k = math.floor((t - t0) / period + 1e-9)          # period start at or before t
+        x0, x1, x2, v0, v1, v2 = q
         while t < t_end:
             t_p = t0 + k * period
             seg_end = min(t_end, t_p + period)
-            held = self._held_target(t_p)
+            h0, h1, h2 = self._held_target(t_p)
             h = seg_end - t
             if self._wn:
                 # exact step of e'' = -wn^2 e - 2 zeta wn e', e = q - held (zero-order hold)
                 p00, p01, p10, p11 = self._phi(h)
-                es = [qq - hd for qq, hd in zip(q[:3], held)]
-                vs = q[3:]
-                q = tuple(hd + p00 * e + p01 * v for hd, e, v in zip(held, es, vs)) + \
-                    tuple(p10 * e + p11 * v for e, v in zip(es, vs))
+                e0, e1, e2 = x0 - h0, x1 - h1, x2 - h2
+                x0, x1, x2 = h0 + p00 * e0 + p01 * v0, h1 + p00 * e1 + p01 * v1, \
+                    h2 + p00 * e2 + p01 * v2
+                v0, v1, v2 = p10 * e0 + p11 * v0, p10 * e1 + p11 * v1, p10 * e2 + p11 * v2
             elif tau > 0:
                 a = math.exp(-h / tau)
-                q = tuple(hd + (qq - hd) * a for hd, qq in zip(held, q[:3])) + (0.0, 0.0, 0.0)
+                x0, x1, x2 = h0 + (x0 - h0) * a, h1 + (x1 - h1) * a, h2 + (x2 - h2) * a
+                v0 = v1 = v2 = 0.0
             else:
-                q = held + (0.0, 0.0, 0.0)
+                x0, x1, x2 = h0, h1, h2
+                v0 = v1 = v2 = 0.0
             t = seg_end
             k += 1
-        return q
+        return (x0, x1, x2, v0, v1, v2)
 
     def _phi(self, h: float) -> tuple:
         key = round(h, 7)
@@ -189,34 +197,41 @@ class ServoEstimate:
         cmds = self._cmds
         i = self._active_index(t)
         tau = self.equivalent_lag_s
-        q = q[:3]
+        cap = self.cap_s
+        n_cmds = len(cmds)
+        x0, x1, x2 = q[0], q[1], q[2]
         while t < t_end:
-            t_act, q_c, rate, moving = cmds[i]
-            t_next_cmd = cmds[i + 1][0] if i + 1 < len(cmds) else math.inf
-            ramp_end = t_act + self.cap_s
+            t_act, q_c, (b0, b1, b2), moving = cmds[i]      # (q_c: 3 angles, or the
+            c0, c1, c2 = q_c[0], q_c[1], q_c[2]             # reset's 6-long state)
+            t_next_cmd = cmds[i + 1][0] if i + 1 < n_cmds else math.inf
+            ramp_end = t_act + cap
             ramping = moving and t < ramp_end
             seg_end = min(t_end, t_next_cmd, ramp_end) if ramping else min(t_end, t_next_cmd)
             h = seg_end - t
-            m = min(t - t_act, self.cap_s)
-            r0 = [qc + r * m for qc, r in zip(q_c, rate)]      # target at the segment start
+            m = min(t - t_act, cap)
+            r0, r1, r2 = c0 + b0 * m, c1 + b1 * m, c2 + b2 * m   # target at the segment start
             if tau > 0:
                 # exact response of a first-order lag to r(t) = r0 + b (t - t_seg), b the
                 # target's slope in the segment (the rate while ramping, else 0)
                 a = math.exp(-h / tau)
                 if ramping:
-                    q = tuple(r + b * (h - tau) + (qq - r + b * tau) * a
-                              for r, b, qq in zip(r0, rate, q))
+                    x0 = r0 + b0 * (h - tau) + (x0 - r0 + b0 * tau) * a
+                    x1 = r1 + b1 * (h - tau) + (x1 - r1 + b1 * tau) * a
+                    x2 = r2 + b2 * (h - tau) + (x2 - r2 + b2 * tau) * a
                 else:
-                    q = tuple(r + (qq - r) * a for r, qq in zip(r0, q))
+                    x0, x1, x2 = r0 + (x0 - r0) * a, r1 + (x1 - r1) * a, r2 + (x2 - r2) * a
+            elif ramping:
+                x0, x1, x2 = r0 + b0 * h, r1 + b1 * h, r2 + b2 * h
             else:
-                q = tuple(r + b * h for r, b in zip(r0, rate)) if ramping else tuple(r0)
+                x0, x1, x2 = r0, r1, r2
             t = seg_end
             if t >= t_next_cmd:
                 i += 1
-        return tuple(q) + (0.0, 0.0, 0.0)
+        return (x0, x1, x2, 0.0, 0.0, 0.0)
 
-    def advance(self, t_s: float) -> np.ndarray:
-        """Propagate the estimate to ``t_s`` and record it in the history."""
+    def advance_to(self, t_s: float) -> None:
+        """Propagate the estimate to ``t_s`` and record it in the history (the per-frame
+        call: :meth:`advance` without building the array)."""
         if t_s > self._t:
             self._q = self._propagate(self._q, self._t, t_s)
             self._t = float(t_s)
@@ -226,16 +241,24 @@ class ServoEstimate:
             self._samples.popleft()
         while len(self._cmds) > 1 and self._cmds[1][0] <= horizon:
             self._cmds.popleft()
+
+    def at_floats(self, t_s: float) -> tuple:
+        """:meth:`at` as a tuple of 3 floats (rad): the control law's per-frame query."""
+        if t_s >= self._t:
+            return self._propagate(self._q, self._t, t_s)[:3]
+        for t_k, q_k in reversed(self._samples):
+            if t_k <= t_s:
+                return self._propagate(q_k, t_k, t_s)[:3]
+        return self._samples[0][1][:3]
+
+    def advance(self, t_s: float) -> np.ndarray:
+        """Propagate the estimate to ``t_s`` and record it in the history."""
+        self.advance_to(t_s)
         return np.array(self._q[:3])
 
     def at(self, t_s: float) -> np.ndarray:
         """Estimated joint angles at time ``t_s`` (past: from the recorded history)."""
-        if t_s >= self._t:
-            return np.array(self._propagate(self._q, self._t, t_s)[:3])
-        for t_k, q_k in reversed(self._samples):
-            if t_k <= t_s:
-                return np.array(self._propagate(q_k, t_k, t_s)[:3])
-        return np.array(self._samples[0][1][:3])
+        return np.array(self.at_floats(t_s))
 
     def predict(self, t_from_s: float, horizon_s: float) -> np.ndarray:
         """Joint angles at t_from + horizon with the setpoints sent so far (state unchanged)."""
