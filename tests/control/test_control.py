@@ -248,6 +248,94 @@ def test_servo_model_history_queries_match_fresh_propagation():
         np.testing.assert_allclose(m.at(t_query), fresh.advance(t_query), atol=1e-9)
 
 
+class _ZipFormServo(ServoEstimate):
+    """ServoEstimate's propagation as it was before it was written out per joint (git
+    5858a12: zip and generators over the joints), for comparison."""
+
+    def _held_target(self, t_p):
+        t_act, q_c, rate, _ = self._cmds[self._active_index(t_p - self.lead_s + 1e-9)]
+        dt = min(max(t_p - t_act, 0.0), self.cap_s)
+        return tuple(qc + r * dt for qc, r in zip(q_c, rate))
+
+    def _propagate_held(self, q, t, t_end):
+        t0, period = self._grid
+        tau = self.lag_s
+        k = math.floor((t - t0) / period + 1e-9)
+        while t < t_end:
+            t_p = t0 + k * period
+            seg_end = min(t_end, t_p + period)
+            held = self._held_target(t_p)
+            h = seg_end - t
+            if self._wn:
+                p00, p01, p10, p11 = self._phi(h)
+                es = [qq - hd for qq, hd in zip(q[:3], held)]
+                vs = q[3:]
+                q = tuple(hd + p00 * e + p01 * v for hd, e, v in zip(held, es, vs)) + \
+                    tuple(p10 * e + p11 * v for e, v in zip(es, vs))
+            elif tau > 0:
+                a = math.exp(-h / tau)
+                q = tuple(hd + (qq - hd) * a for hd, qq in zip(held, q[:3])) + (0.0, 0.0, 0.0)
+            else:
+                q = held + (0.0, 0.0, 0.0)
+            t = seg_end
+            k += 1
+        return q
+
+    def _propagate_continuous(self, q, t, t_end):
+        cmds = self._cmds
+        i = self._active_index(t)
+        tau = self.equivalent_lag_s
+        q = q[:3]
+        while t < t_end:
+            t_act, q_c, rate, moving = cmds[i]
+            t_next_cmd = cmds[i + 1][0] if i + 1 < len(cmds) else math.inf
+            ramp_end = t_act + self.cap_s
+            ramping = moving and t < ramp_end
+            seg_end = min(t_end, t_next_cmd, ramp_end) if ramping else min(t_end, t_next_cmd)
+            h = seg_end - t
+            m = min(t - t_act, self.cap_s)
+            r0 = [qc + r * m for qc, r in zip(q_c, rate)]
+            if tau > 0:
+                a = math.exp(-h / tau)
+                if ramping:
+                    q = tuple(r + b * (h - tau) + (qq - r + b * tau) * a
+                              for r, b, qq in zip(r0, rate, q))
+                else:
+                    q = tuple(r + (qq - r) * a for r, qq in zip(r0, q))
+            else:
+                q = tuple(r + b * h for r, b in zip(r0, rate)) if ramping else tuple(r0)
+            t = seg_end
+            if t >= t_next_cmd:
+                i += 1
+        return tuple(q) + (0.0, 0.0, 0.0)
+
+
+@pytest.mark.parametrize("model", ["continuous", "continuous no lag", "held", "held no lag",
+                                   "held second order"])
+def test_servo_model_per_joint_is_the_zip_form_bit_for_bit(model):
+    """The servo model written out per joint against its former zip form: advance / at /
+    at_floats give the same bits over a run of random setpoints (some at rest), each delay
+    model and response."""
+    lag = 0.0 if "no lag" in model else 0.02
+    kw = dict(natural_hz=8.0, damping=0.6) if "second" in model else {}
+    a = ServoEstimate(np.zeros(3), 0.0, delay_s=0.010, lag_s=lag, **kw)
+    b = _ZipFormServo(np.zeros(3), 0.0, delay_s=0.010, lag_s=lag, **kw)
+    if model.startswith("held"):
+        for m in (a, b):
+            m.set_period_grid(0.0013, 0.02, 0.0005)
+    rng = np.random.default_rng(len(model))
+    t = 0.0
+    for k in range(300):
+        t += rng.uniform(0.8, 1.2) / 45
+        got = a.advance(t + 0.001)
+        assert np.array_equal(got, b.advance(t + 0.001))
+        for dt in (-0.03, -0.022, -0.005, 0.0, 0.015):
+            assert a.at_floats(t + dt) == tuple(b.at(t + dt).tolist())
+        q, r = rng.normal(0, 0.3, 3), rng.normal(0, 0.5, 3) * (k % 7 != 0)
+        a.command(t + 0.001, q, r)
+        b.command(t + 0.001, q, r)
+
+
 def test_sample_window_keeps_order_across_compaction_and_growth():
     """The preallocated window equals a plain list with the same drop rule, while it
     compacts (start reaches the end of the buffer) and grows (more live samples than it

@@ -14,6 +14,8 @@ from gimbal_vbac.control.ibvs import (
     damped_pinv,
     feature_jacobian,
     integrate_setpoint,
+    integrate_setpoint_floats,
+    integrate_setpoint_unchecked,
     interaction_for,
     interaction_matrix,
     joint_rates,
@@ -450,3 +452,20 @@ def test_depth_estimate_couples_with_wrist_offset_but_goal_is_unchanged():
         q_dots.append(r.q_dot_rad_s[0])
     rel = np.linalg.norm(q_dots[0] - q_dots[2]) / np.linalg.norm(q_dots[1])
     assert 1e-3 < rel < 0.5
+
+
+def test_integrate_setpoint_floats_is_the_array_form_bit_for_bit():
+    """The feed-forward law's float form against integrate_setpoint_unchecked: the same bits,
+    within the speed limit, scaled to it, and clipped at the joint limits."""
+    rng = np.random.default_rng(21)
+    lo, hi = np.radians([-170.0, 15.0, -90.0]), np.radians([170.0, 165.0, 90.0])
+    vmax = np.radians([600.0, 600.0, 400.0])
+    for _ in range(2000):
+        q = rng.uniform(lo, hi)
+        qd = rng.normal(0.0, 8.0, 3) * rng.choice([0.01, 1.0, 3.0])    # rad/s, some > vmax
+        dt = float(rng.uniform(0.005, 0.5))                             # s (long: limits hit)
+        q_new, at_limit = integrate_setpoint_unchecked(q, qd, dt, lo, hi, vmax)
+        f_new, f_lim = integrate_setpoint_floats(q.tolist(), qd.tolist(), dt, lo.tolist(),
+                                                 hi.tolist(), vmax.tolist())
+        np.testing.assert_array_equal(np.array(f_new), q_new)
+        np.testing.assert_array_equal(np.array(f_lim), at_limit)
