@@ -26,6 +26,7 @@ controller clock. Pure: arrays and floats in and out.
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 from typing import Optional, Sequence
 
@@ -38,47 +39,41 @@ __all__ = ["SampleWindow", "DisturbanceFit", "fit_polynomial", "predict_setpoint
 
 
 class SampleWindow:
-    """Time-stamped samples (t, x) of a sliding window in one preallocated buffer.
+    """Time-stamped samples (t, x) of a sliding window, oldest first.
 
-    ``t`` (n,) and ``q`` (n, dim) are views of the live samples, oldest first: the disturbance
-    fit reads them as arrays without stacking a list every frame. Appending past the end
-    moves the live window to the front (amortised O(1)); the buffer doubles when full."""
+    Kept as Python floats, ``times`` and ``rows`` (deques of floats and of dim-tuples): the
+    disturbance fit (:func:`fit_polynomial`) reads them as floats every frame, and a
+    preallocated array buffer cost it ~10 numpy calls a frame (writes, views, ``tolist``).
+    ``t`` (n,) and ``q`` (n, dim) build arrays for other readers. ``capacity`` is accepted
+    for the callers of the former buffer; the deques grow as needed."""
 
     def __init__(self, dim: int, capacity: int = 64):
-        self._t = np.empty(capacity)
-        self._q = np.empty((capacity, dim))
-        self._start = 0
-        self._end = 0
+        self.dim = int(dim)
+        self.times: deque[float] = deque()
+        self.rows: deque[tuple] = deque()
 
     def __len__(self) -> int:
-        return self._end - self._start
+        return len(self.times)
 
     @property
     def t(self) -> np.ndarray:
-        return self._t[self._start:self._end]
+        return np.array(self.times, dtype=float)
 
     @property
     def q(self) -> np.ndarray:
-        return self._q[self._start:self._end]
+        return np.array(self.rows, dtype=float).reshape(-1, self.dim)
 
-    def append(self, t: float, x: np.ndarray) -> None:
-        if self._end == len(self._t):
-            n = len(self)
-            if n == len(self._t):                           # full: grow
-                self._t = np.concatenate([self._t, np.empty(n)])
-                self._q = np.concatenate([self._q, np.empty_like(self._q)])
-            else:
-                self._t[:n] = self._t[self._start:self._end]
-                self._q[:n] = self._q[self._start:self._end]
-                self._start, self._end = 0, n
-        self._t[self._end] = t
-        self._q[self._end] = x
-        self._end += 1
+    def append(self, t: float, x) -> None:
+        """Add sample x (an array or dim floats) at t."""
+        self.times.append(float(t))
+        self.rows.append(tuple(x.tolist()) if isinstance(x, np.ndarray) else tuple(map(float, x)))
 
     def drop_before(self, t_min: float, keep: int) -> None:
         """Drop samples older than ``t_min``, but keep at least the newest ``keep``."""
-        while self._end - self._start > keep and self._t[self._start] < t_min:
-            self._start += 1
+        times = self.times
+        while len(times) > keep and times[0] < t_min:
+            times.popleft()
+            self.rows.popleft()
 
 
 class DisturbanceFit:
@@ -102,8 +97,18 @@ class DisturbanceFit:
         self.accel = np.zeros(self.dim)   # its derivative (rad/s^2)
         self.value = np.array(x0, dtype=float)
         self.window = SampleWindow(self.dim)
-        self.var: np.ndarray | None = None          # q* measurement noise (rad^2)
+        self._var: list | None = None               # q* measurement noise (rad^2)
         self.t_s: float | None = None               # time of the newest sample
+
+    @property
+    def var(self) -> np.ndarray | None:
+        """The smoothed measurement noise of q* per component (rad^2), None before a fit
+        with a spare degree of freedom."""
+        return None if self._var is None else np.array(self._var)
+
+    @var.setter
+    def var(self, v) -> None:
+        self._var = None if v is None else np.asarray(v, dtype=float).tolist()
 
     def clear(self) -> None:
         """Fit afresh from the next sample on (the noise estimate is kept)."""
@@ -125,14 +130,14 @@ class DisturbanceFit:
             return None
         order = 2 if n >= 5 else 1
         value, rate, c2, var_c1, var_c2, rss, r2_last = fit_polynomial(
-            hist.t.tolist(), hist.q.tolist(), self.t_s, order)
+            hist.times, hist.rows, self.t_s, order)
         dof = n - (order + 1)
         resid2 = None
-        var = None if self.var is None else self.var.tolist()
+        var = self._var
         if dof > 0:
             fresh = [v / dof for v in rss]
             var = fresh if var is None else [0.9 * v + 0.1 * f for v, f in zip(var, fresh)]
-            self.var = np.array(var)
+            self._var = var
             resid2 = r2_last / self.dim
         if var is not None:
             # Shrink the derivatives by their significance: at rest they are pure
@@ -166,7 +171,7 @@ class DisturbanceFit:
         """Take over ``other``'s samples and estimate, shifted by ``offset`` (a change of
         reference between two users of the estimate: the motion carries on, the origin moves)."""
         off = np.asarray(offset, float)
-        self.window = SampleWindow(self.dim, capacity=max(64, len(other.window)))
+        self.window = SampleWindow(self.dim)
         for t, q in zip(other.window.t, other.window.q):
             self.window.append(float(t), q + off)
         self.value = other.value + off
@@ -231,8 +236,7 @@ def fit_polynomial(t_s: Sequence[float], rows: Sequence[Sequence[float]], t0_s: 
         var_c2 = 1.0 / spp
     c0, c1, c2, rss = [0.0] * dim, [0.0] * dim, [0.0] * dim, [0.0] * dim
     r2_last = 0.0
-    for j in range(dim):
-        col = [row[j] for row in rows]
+    for j, col in enumerate(zip(*rows)):
         qm = 0.0
         for q in col:
             qm += q
