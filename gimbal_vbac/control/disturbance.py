@@ -93,12 +93,60 @@ class DisturbanceFit:
 
     def reset(self, x0: np.ndarray) -> None:
         """Start afresh at ``x0`` (no samples, no motion, no noise estimate)."""
-        self.rate = np.zeros(self.dim)    # filtered rate of q* (rad/s)
-        self.accel = np.zeros(self.dim)   # its derivative (rad/s^2)
-        self.value = np.array(x0, dtype=float)
+        zeros = [0.0] * self.dim
+        self._set(np.asarray(x0, dtype=float).reshape(self.dim).tolist(), zeros, zeros)
         self.window = SampleWindow(self.dim)
         self._var: list | None = None               # q* measurement noise (rad^2)
         self.t_s: float | None = None               # time of the newest sample
+
+    # value, rate and accel are kept as lists of floats (what the hold law's setpoint tail
+    # reads every frame: floats()) and built into arrays only when asked for.
+
+    def _set(self, value: list, rate: list, accel: list) -> None:
+        self._floats = (value, rate, accel)
+        self._arrays: list = [None, None, None]
+
+    def floats(self) -> tuple[list, list, list]:
+        """(value, rate, accel) as lists of dim floats (rad, rad/s, rad/s^2)."""
+        return self._floats
+
+    def _array(self, i: int) -> np.ndarray:
+        a = self._arrays[i]
+        if a is None:
+            a = self._arrays[i] = np.array(self._floats[i])
+        return a
+
+    def _replace(self, i: int, x) -> None:
+        f = list(self._floats)
+        f[i] = np.asarray(x, dtype=float).reshape(self.dim).tolist()
+        self._set(*f)
+
+    @property
+    def value(self) -> np.ndarray:
+        """q* at the newest sample's time (rad), (dim,)."""
+        return self._array(0)
+
+    @value.setter
+    def value(self, x) -> None:
+        self._replace(0, x)
+
+    @property
+    def rate(self) -> np.ndarray:
+        """The filtered rate of q* (rad/s), (dim,)."""
+        return self._array(1)
+
+    @rate.setter
+    def rate(self, x) -> None:
+        self._replace(1, x)
+
+    @property
+    def accel(self) -> np.ndarray:
+        """Its derivative (rad/s^2), (dim,)."""
+        return self._array(2)
+
+    @accel.setter
+    def accel(self, x) -> None:
+        self._replace(2, x)
 
     @property
     def var(self) -> np.ndarray | None:
@@ -124,9 +172,8 @@ class DisturbanceFit:
         self.t_s = float(t_s)
         n = len(hist)
         if n < 3:
-            self.value = np.array(x, dtype=float)
-            self.rate[:] = 0.0
-            self.accel[:] = 0.0
+            zeros = [0.0] * self.dim
+            self._set(list(hist.rows[-1]), zeros, zeros)
             return None
         order = 2 if n >= 5 else 1
         value, rate, c2, var_c1, var_c2, rss, r2_last = fit_polynomial(
@@ -153,11 +200,9 @@ class DisturbanceFit:
                 b = c2[j]
                 b2 = b * b
                 c2[j] = b * (b2 / (b2 + 4.0 * (var_c2 * v) + 1e-30))
-        self.value = np.array(value)
-        self.rate = np.array(rate)
         # (A cubic was tried: its extrapolation over the ~55 ms horizon amplifies the servo
         # ripple in q* enough to destabilise the loop; the quadratic is the measured best.)
-        self.accel = np.array([2.0 * c for c in c2])            # d^2/dt^2 of c2 tau^2
+        self._set(value, rate, [2.0 * c for c in c2])           # accel: d^2/dt^2 of c2 tau^2
         return resid2
 
     def predict(self, t_s: float) -> np.ndarray:

@@ -268,9 +268,9 @@ class FeedforwardLaw:
         The lambda of the P law is not used: the gap is mostly servo ripple and prediction
         noise, not the disturbance."""
         beta = 1.0 - math.exp(-self.correction_gain * dt_s)
-        fit = self.disturbance
-        return predict_setpoint(core.q_cmd.tolist(), core.q_rate.tolist(), fit.value.tolist(),
-                                fit.rate.tolist(), fit.accel.tolist(), horizon, dt_s, beta,
+        value, rate, accel = self.disturbance.floats()
+        return predict_setpoint(core.q_cmd.tolist(), core.q_rate.tolist(), value, rate, accel,
+                                horizon, dt_s, beta,
                                 core.max_speed_list, core.tick_list, accel_factor, rate_factor)
 
     def _update_disturbance(self, q_star: np.ndarray, t_exp: float) -> None:

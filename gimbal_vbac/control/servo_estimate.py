@@ -40,6 +40,13 @@ def second_order_transition(wn: float, zeta: float, h: float) -> tuple[float, fl
             (l1 * e1 - l2 * e2) / d)
 
 
+def _floats3(x) -> tuple:
+    """3 joint values as a tuple of floats (a float64 (3,) array, the core's case, directly)."""
+    if isinstance(x, np.ndarray) and x.dtype == np.float64 and x.shape == (3,):
+        return tuple(x.tolist())
+    return tuple(np.asarray(x, dtype=float).reshape(3).tolist())
+
+
 class ServoEstimate:
     """Host-side estimate of the true joint angles from the setpoints sent (no feedback exists).
 
@@ -118,14 +125,13 @@ class ServoEstimate:
         Stored with its activation time, which is returned: with the period grid, when the
         firmware receives it (it extrapolates from then); without, the average time it
         reaches the servo."""
-        rate = (0.0, 0.0, 0.0) if rate_rad_s is None else \
-            tuple(np.asarray(rate_rad_s, dtype=float).reshape(3).tolist())
+        rate = (0.0, 0.0, 0.0) if rate_rad_s is None else _floats3(rate_rad_s)
         t_act = t_write_s + (self.transport_s if self._grid is not None else self.delay_s)
         # the link is FIFO: a later setpoint never acts before an earlier one (the times stay
         # sorted even when the clock sync switches the delay model; the searches rely on it)
         t_act = max(t_act, self._cmds[-1][0])
-        q = tuple(np.asarray(q_target_rad, dtype=float).reshape(3).tolist())
-        self._cmds.append((t_act, q, rate, any(r != 0.0 for r in rate)))
+        q = _floats3(q_target_rad)
+        self._cmds.append((t_act, q, rate, rate[0] != 0.0 or rate[1] != 0.0 or rate[2] != 0.0))
         return t_act
 
     def _held_target(self, t_p: float) -> tuple:
