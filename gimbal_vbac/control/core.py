@@ -90,7 +90,8 @@ class ControlCore:
         t_act = self.servo.command(t_write_s, self.q_cmd, self.q_rate)
         hook = getattr(self.law_impl, "commanded", None)
         if hook is not None:
-            hook(t_act, self.q_cmd, self.q_rate)
+            _, q, rate, _ = self.servo.last_command   # the floats the servo model keeps
+            hook(t_act, q, rate)
 
     def background(self, t_now_s: float) -> None:
         """Work off the latency path, after the setpoint is written (the law's estimators)."""
@@ -159,10 +160,13 @@ class ControlCore:
         return integrate_setpoint_unchecked(self.q_cmd, q_dot_rad_s, dt_s, w.lower_rad,
                                             w.upper_rad, w.max_speed_rad_s)
 
-    def integrate_floats(self, q_dot_rad_s: list, dt_s: float) -> tuple[list, list]:
-        """:meth:`integrate` on lists of 3 floats (ibvs.integrate_setpoint_floats)."""
-        return integrate_setpoint_floats(self.q_cmd.tolist(), q_dot_rad_s, dt_s, self.lower_list,
-                                         self.upper_list, self.max_speed_list)
+    def integrate_floats(self, q_dot_rad_s: list, dt_s: float,
+                         q_cmd: list | None = None) -> tuple[list, list]:
+        """:meth:`integrate` on lists of 3 floats (ibvs.integrate_setpoint_floats); q_cmd:
+        the setpoint as floats when the caller has them."""
+        return integrate_setpoint_floats(self.q_cmd.tolist() if q_cmd is None else q_cmd,
+                                         q_dot_rad_s, dt_s, self.lower_list, self.upper_list,
+                                         self.max_speed_list)
 
     def commit_floats(self, q_new: list, q_dot: list, q_rate: list, at_limit: list,
                       gain: float, error_norm: float, horizon_s: float) -> ControlOutput:

@@ -162,12 +162,12 @@ class FeedforwardLaw:
         q_exp = core.servo.at_floats(t_exp)               # joints when the image was exposed
         dq_ls = core.gauss_newton_step(s, s_star, q_exp)
         lam = core.gain._value(float(np.abs(e).max()))
+        d0, d1, d2 = dq_ls.tolist()
         if self.estimate_timing:
-            self.estimator.observe(t_exp + core.camera_latency_s, dq_ls)
+            self.estimator.observe(t_exp + core.camera_latency_s, (d0, d1, d2))
         # q* = the joint angles that would have cancelled the error at exposure time. It
         # moves only with the disturbance (our own motion cancels out through q_exp), so
         # its rate is q_dot* = -J^+ e_t, e_t = e_dot - J q_dot_servo (docs/control.md).
-        d0, d1, d2 = dq_ls.tolist()
         q_star = [q_exp[0] - d0, q_exp[1] - d1, q_exp[2] - d2]
         gap = self._t_last is not None and t_exp - self._t_last > self.GAP_S
         if gap:
@@ -193,15 +193,15 @@ class FeedforwardLaw:
         horizon = horizon_factor * ((t_now_s - t_exp) + self.actuation_delay_s
                                     + core.servo.equivalent_lag_s) \
             if self.latency_compensation else 0.0
-        targets, rates = self._targets(core, horizon, dt_s, accel_factor, rate_factor)
         q_cmd = core.q_cmd.tolist()
+        targets, rates = self._targets(core, horizon, dt_s, accel_factor, rate_factor, q_cmd)
         q_dot = [(targets[j] - q_cmd[j]) / dt_s for j in range(3)]
-        q_new, at_limit = core.integrate_floats(q_dot, dt_s)
+        q_new, at_limit = core.integrate_floats(q_dot, dt_s, q_cmd)
         return core.commit_floats(q_new, q_dot, rates, at_limit, lam, error_norm, horizon)
 
     # ------------------------------------------------------------------ robustness
 
-    def commanded(self, t_act_s: float, q_rad: np.ndarray, rate_rad_s: np.ndarray) -> None:
+    def commanded(self, t_act_s: float, q_rad, rate_rad_s) -> None:
         if self.estimate_timing:
             self.estimator.commanded(t_act_s, q_rad, rate_rad_s)
 
@@ -261,7 +261,7 @@ class FeedforwardLaw:
                  arm.describe(self.LEVELS), why)
 
     def _targets(self, core, horizon: float, dt_s: float, accel_factor: float,
-                 rate_factor: float) -> tuple[list, list]:
+                 rate_factor: float, q_cmd: Optional[list] = None) -> tuple[list, list]:
         """The setpoint and its extrapolation rate per joint
         (:func:`~gimbal_vbac.control.disturbance.predict_setpoint`): the previous setpoint
         carried on at its rate, the gap to the predicted q* closed at correction_gain (1/s).
@@ -269,7 +269,8 @@ class FeedforwardLaw:
         noise, not the disturbance."""
         beta = 1.0 - math.exp(-self.correction_gain * dt_s)
         value, rate, accel = self.disturbance.floats()
-        return predict_setpoint(core.q_cmd.tolist(), core.q_rate.tolist(), value, rate, accel,
+        return predict_setpoint(core.q_cmd.tolist() if q_cmd is None else q_cmd,
+                                core.q_rate.tolist(), value, rate, accel,
                                 horizon, dt_s, beta,
                                 core.max_speed_list, core.tick_list, accel_factor, rate_factor)
 

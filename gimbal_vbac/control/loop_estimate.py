@@ -100,14 +100,20 @@ class LoopEstimator:
         self._cmds.clear()
         self._pending = None
 
-    def observe(self, t_capture_s: float, dq_ls: np.ndarray) -> None:
-        """A frame's J^+ e (rad, (3,)), stamped with its capture time."""
-        self._obs.append((float(t_capture_s), np.array(dq_ls, float)))
+    # The history holds each vector as a copy (an array given) or as given (a tuple of
+    # floats, immutable: the hold law's per-frame calls, which saves a numpy call each);
+    # scores() stacks either kind into the same float64 arrays.
+
+    def observe(self, t_capture_s: float, dq_ls) -> None:
+        """A frame's J^+ e (rad, (3,) array or 3-tuple of floats), stamped with its capture
+        time."""
+        self._obs.append((float(t_capture_s), _held(dq_ls)))
         self._trim(t_capture_s)
 
-    def commanded(self, t_act_s: float, q_rad: np.ndarray, rate_rad_s: np.ndarray) -> None:
-        """A setpoint reached the firmware at t_act_s (it extrapolates it at rate_rad_s)."""
-        self._cmds.append((float(t_act_s), np.array(q_rad, float), np.array(rate_rad_s, float)))
+    def commanded(self, t_act_s: float, q_rad, rate_rad_s) -> None:
+        """A setpoint reached the firmware at t_act_s (it extrapolates it at rate_rad_s);
+        each a (3,) array or a 3-tuple of floats."""
+        self._cmds.append((float(t_act_s), _held(q_rad), _held(rate_rad_s)))
         # While a mode drives, frames are not observed (a mode's q* is not the law's) but the
         # controller still reports every write: the history must not grow. The bound is looser
         # than _trim's (a second more), so while frames are observed _trim alone decides.
@@ -243,6 +249,11 @@ class LoopEstimator:
         resid = win @ RESIDUAL_FIR                                    # (2K, J, N-4, 3)
         rms = np.sqrt(np.mean(resid * resid, axis=(2, 3)))            # (2K, J)
         return rms.reshape(2, n_lag, -1).transpose(2, 1, 0)           # (J, K, 2)
+
+
+def _held(x):
+    """What the history keeps of a vector: a tuple of floats as it is, else a float copy."""
+    return x if type(x) is tuple else np.array(x, float)
 
 
 def _steps(lags_s: np.ndarray, wn: np.ndarray, zeta: float,

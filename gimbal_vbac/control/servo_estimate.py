@@ -134,6 +134,12 @@ class ServoEstimate:
         self._cmds.append((t_act, q, rate, rate[0] != 0.0 or rate[1] != 0.0 or rate[2] != 0.0))
         return t_act
 
+    @property
+    def last_command(self) -> tuple:
+        """The newest command as kept: (t_act, q, rate, moving), q and rate 3-tuples of floats
+        (the reset's state has 6 entries in q)."""
+        return self._cmds[-1]
+
     def _held_target(self, t_p: float) -> tuple:
         """Target of the pulse starting at t_p: the latest setpoint received by t_p - lead_s
         (when the firmware computes it), extrapolated to t_p (capped)."""

@@ -377,3 +377,24 @@ def test_command_history_stays_bounded_without_frames():
     span = est._cmds[-1][0] - est._cmds[0][0]
     assert span <= est.window_s + 1.2 + dt
     assert len(est._cmds) <= (est.window_s + 1.2) / dt + 2
+
+
+def test_a_history_of_float_tuples_scores_as_one_of_arrays():
+    """The hold law hands its vectors over as tuples of floats (kept as given, no copy);
+    arrays are copied. Either way the candidates' scores are the same bits."""
+    obs, setpoints = loop_data(Truth(0.040, 0.035))
+    a, b = LoopEstimator(*GUESS), LoopEstimator(*GUESS)
+    for t, y in obs:
+        a.observe(t, np.asarray(y, float))
+        b.observe(t, tuple(np.asarray(y, float).tolist()))
+    for t, q, r in setpoints:
+        a.commanded(t, np.asarray(q, float), np.asarray(r, float))
+        b.commanded(t, tuple(np.asarray(q, float).tolist()), tuple(np.asarray(r, float).tolist()))
+    lat, lag = np.array([0.02, 0.04, 0.06]), np.array([0.02, 0.035])
+    sa, sb = a.scores(GRID, lat, lag, LEAD), b.scores(GRID, lat, lag, LEAD)
+    assert sa is not None and np.array_equal(sa, sb)
+    # an array handed over is copied: changing it afterwards changes nothing
+    y = np.ones(3)
+    a.observe(obs[-1][0] + 0.02, y)
+    y[:] = 5.0
+    assert np.array_equal(a._obs[-1][1], np.ones(3))
