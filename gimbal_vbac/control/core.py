@@ -19,9 +19,9 @@ import math
 import numpy as np
 
 from ..config import Config
-from .ibvs import (AdaptiveGain, damped_ls_step, integrate_setpoint_floats,
-                   integrate_setpoint_unchecked, ls_workspace)
-from .kinematics import ee_jacobian_floats
+from .ibvs import (AdaptiveGain, damped_ls_step_eje, integrate_setpoint_floats,
+                   integrate_setpoint_unchecked, ls_workspace, twist_map)
+from .kinematics import ee_jacobian_rows
 from .laws import Law, make_law
 from .output import ControlOutput
 from .servo_estimate import ServoEstimate
@@ -55,6 +55,7 @@ class ControlCore:
                                    natural_hz=c.feedforward.servo_natural_hz,
                                    damping=c.feedforward.servo_damping)
         self._ls_work = ls_workspace(0)              # scratch of damped_ls_step
+        self._tmap_key: tuple | None = None          # (1/Z, cVe) of the cached twist map
         self.reset(self.wrist.home_rad, 0.0)
 
     # ---------------------------------------------------------------- state
@@ -148,11 +149,15 @@ class ControlCore:
         """J^+ e (rad) for J = L_hat cVe eJe(q), without forming J (ibvs.damped_ls_step).
         q_rad: (3,) array or 3 floats."""
         q1, q2, q3 = q_rad.tolist() if isinstance(q_rad, np.ndarray) else q_rad
-        M = self.wrist.cVe @ ee_jacobian_floats(q1, q2, q3, self.wrist.L_m)
         if self._ls_work.n != s.shape[0]:
             self._ls_work = ls_workspace(s.shape[0])
-        return damped_ls_step(s, s_star, self.interaction, 1.0 / self.depth_m, M,
-                              self.damping, self._ls_work)
+        inv_z, cVe = 1.0 / self.depth_m, self.wrist.cVe
+        key = self._tmap_key
+        if key is None or key[0] != inv_z or key[1] is not cVe:
+            self._tmap_key, self._tmap = (inv_z, cVe), twist_map(inv_z, cVe)
+        return damped_ls_step_eje(s, s_star, self.interaction, inv_z, self._tmap, cVe,
+                                  ee_jacobian_rows(q1, q2, q3, self.wrist.L_m), self.damping,
+                                  self._ls_work)
 
     def integrate(self, q_dot_rad_s: np.ndarray, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
         """q_cmd + q_dot dt, clamped to the joint limits and the servo speeds."""

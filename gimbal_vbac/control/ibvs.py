@@ -331,12 +331,46 @@ def damped_ls_step(s: np.ndarray, s_star: np.ndarray, choice: str, inv_z: float,
     """
     n = s.shape[0]
     wk = work if work is not None and work.n == n else LsWorkspace(n)
+    wk.M[:6, :3] = M
+    return _ls_from_map(s, s_star, choice, inv_z, _augmented_map(inv_z), mu, wk, None)
+
+
+def twist_map(inv_z: float, cVe: np.ndarray) -> np.ndarray:
+    """(2, 8, 7): :func:`_augmented_map` times [[cVe, 0], [0, 1]], so that D_k = map[k] @
+    [[eJe, 0], [0, 1]] (:func:`damped_ls_step_eje`): for a fixed mount the product cVe eJe
+    need not be formed every frame. Read-only."""
+    V = np.zeros((7, 7))
+    V[:6, :6] = cVe
+    V[6, 6] = 1.0
+    out = _augmented_map(inv_z) @ V
+    out.flags.writeable = False
+    return out
+
+
+def damped_ls_step_eje(s: np.ndarray, s_star: np.ndarray, choice: str, inv_z: float,
+                       tmap: np.ndarray, cVe: np.ndarray, eJe_rows, mu: float,
+                       work: LsWorkspace) -> np.ndarray:
+    """:func:`damped_ls_step` for M = cVe eJe with ``tmap`` = :func:`twist_map` (inv_z,
+    cVe) and eJe given as rows (6 lists of 3 floats, kinematics.ee_jacobian_rows), written
+    into the workspace: the control core's per-frame form, two numpy calls fewer (the array
+    of eJe and the product cVe eJe; cVe eJe is formed only on the undamped branch). Equal
+    to damped_ls_step to round-off (the products associate differently); ``work`` must be
+    for N points."""
+    work.M[:6, :3] = eJe_rows
+    return _ls_from_map(s, s_star, choice, inv_z, tmap, mu, work, cVe)
+
+
+def _ls_from_map(s: np.ndarray, s_star: np.ndarray, choice: str, inv_z: float,
+                 tmap: np.ndarray, mu: float, wk: LsWorkspace,
+                 cVe: np.ndarray | None) -> np.ndarray:
+    """The body of :func:`damped_ls_step`: wk.M holds [[M, 0], [0, 1]] (cVe None) or
+    [[eJe, 0], [0, 1]] (tmap then includes cVe)."""
+    n = s.shape[0]
     np.concatenate((s.T, s_star.T), out=wk.pts)
     np.multiply(wk.pairs[:, :, None], wk.pairs[:, None, :], out=wk.prods)
     W = _CHOICE_MAPS[choice] @ wk.Z                          # (8, N): [B e_x e_y]^T
     H = W @ W.T                                              # (8, 8)
-    wk.M[:6, :3] = M
-    D = _augmented_map(inv_z) @ wk.M                         # (2, 8, 4)
+    D = tmap @ wk.M                                          # (2, 8, 4)
     F = np.matmul(D.transpose(0, 2, 1), H @ D).tolist()      # (2, 4, 4)
     (a0, b0, c0, g0), (_, d0, e0, h0), (_, _, f0, i0), _ = F[0]
     (a1, b1, c1, g1), (_, d1, e1, h1), (_, _, f1, i1), _ = F[1]
@@ -345,6 +379,7 @@ def damped_ls_step(s: np.ndarray, s_star: np.ndarray, choice: str, inv_z: float,
     mu2 = mu * mu
     if mu == 0.0 or mu2 < _MIN_RELATIVE_DAMPING_SQ * (a + d + f):
         # (nearly) undamped: the normal equations would lose digits; the SVD form instead
+        M = wk.M[:6, :3].copy() if cVe is None else cVe @ wk.M[:6, :3]
         pts = s if choice == "current" else s_star
         L = _interaction_into(pts, inv_z, np.empty((2 * n, 6)))
         if choice == "mean":

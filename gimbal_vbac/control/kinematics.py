@@ -426,18 +426,25 @@ def _ee_jacobian_into(q: np.ndarray, L: float, out: np.ndarray) -> np.ndarray:
     return out
 
 
+def ee_jacobian_rows(q1: float, q2: float, q3: float, L: float) -> list:
+    """eJe (6, 3) for one configuration given as floats, as nested lists of floats (written
+    straight into a caller's buffer by the control loop; q1 does not enter: eJe is in the
+    end-effector frame)."""
+    c2, s2 = math.cos(q2), math.sin(q2)
+    c3, s3 = math.cos(q3), math.sin(q3)
+    return [[s2 * s3 * L, c3 * L, 0.0],
+            [c3 * s2 * L, -s3 * L, 0.0],
+            [0.0, 0.0, 0.0],
+            [-c3 * s2, s3, 0.0],
+            [s2 * s3, c3, 0.0],
+            [c2, 0.0, 1.0]]
+
+
 def ee_jacobian_floats(q1: float, q2: float, q3: float, L: float) -> np.ndarray:
     """_ee_jacobian_into for one configuration given as floats (the control loop's case):
     math.sin/cos and one array build instead of ~20 numpy calls. Same entries (a test
     checks them against ee_jacobian)."""
-    c2, s2 = math.cos(q2), math.sin(q2)
-    c3, s3 = math.cos(q3), math.sin(q3)
-    return np.array([[s2 * s3 * L, c3 * L, 0.0],
-                     [c3 * s2 * L, -s3 * L, 0.0],
-                     [0.0, 0.0, 0.0],
-                     [-c3 * s2, s3, 0.0],
-                     [s2 * s3, c3, 0.0],
-                     [c2, 0.0, 1.0]])
+    return np.array(ee_jacobian_rows(q1, q2, q3, L))
 
 
 def rotation_singularity_measure(q) -> np.ndarray | float:

@@ -9,6 +9,8 @@ import pytest
 from gimbal_vbac.control.ibvs import (
     AdaptiveGain,
     damped_ls_step,
+    damped_ls_step_eje,
+    twist_map,
     inv_spd_small,
     ls_workspace,
     damped_pinv,
@@ -23,6 +25,7 @@ from gimbal_vbac.control.ibvs import (
 )
 from gimbal_vbac.control.kinematics import (
     Q_HOME_RAD,
+    ee_jacobian_rows,
     ee_jacobian,
     homogeneous,
     rpy_deg_to_matrix,
@@ -469,3 +472,25 @@ def test_integrate_setpoint_floats_is_the_array_form_bit_for_bit():
                                                  hi.tolist(), vmax.tolist())
         np.testing.assert_array_equal(np.array(f_new), q_new)
         np.testing.assert_array_equal(np.array(f_lim), at_limit)
+
+
+@pytest.mark.parametrize("choice", ["current", "desired", "mean"])
+def test_damped_ls_step_eje_equals_damped_ls_step(choice):
+    """The core's form (cVe folded into the cached map, eJe written as rows) against
+    damped_ls_step with M = cVe eJe: 1e-12 relative, on both branches (mu 0: SVD)."""
+    rng = np.random.default_rng(31 + len(choice))
+    for _ in range(150):
+        n = int(rng.integers(3, 250))
+        s = rng.uniform(-0.6, 0.6, (n, 2))
+        s_star = s + rng.normal(0.0, 0.05, (n, 2))
+        q = np.array([rng.uniform(-1.5, 1.5), rng.uniform(0.2, 2.9), rng.uniform(-1.5, 1.5)])
+        cVe = velocity_twist(homogeneous(rpy_deg_to_matrix(*rng.uniform(-180, 180, 3)),
+                                         rng.normal(0.0, 0.05, 3)))
+        inv_z = 1.0 / rng.uniform(0.5, 5.0)
+        tmap = twist_map(inv_z, cVe)
+        for mu in (0.0, 0.01, 1.0):
+            expected = damped_ls_step(s, s_star, choice, inv_z, cVe @ ee_jacobian(q, 0.03), mu)
+            got = damped_ls_step_eje(s, s_star, choice, inv_z, tmap, cVe,
+                                     ee_jacobian_rows(*q.tolist(), 0.03), mu, ls_workspace(n))
+            np.testing.assert_allclose(got, expected, rtol=1e-12,
+                                       atol=1e-12 * np.abs(expected).max())
