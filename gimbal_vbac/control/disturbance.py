@@ -254,10 +254,7 @@ def fit_polynomial(t_s: Sequence[float], rows: Sequence[Sequence[float]], t0_s: 
     n = len(t_s)
     dim = len(rows[0])
     tau = [t - t0_s for t in t_s]
-    m = 0.0
-    for v in tau:
-        m += v
-    m /= n
+    m = sum(tau) / n            # (sum(): the same left-to-right double sum as a loop, in C)
     us = [v - m for v in tau]
     suu = 0.0
     suuu = 0.0
@@ -282,20 +279,15 @@ def fit_polynomial(t_s: Sequence[float], rows: Sequence[Sequence[float]], t0_s: 
     c0, c1, c2, rss = [0.0] * dim, [0.0] * dim, [0.0] * dim, [0.0] * dim
     r2_last = 0.0
     for j, col in enumerate(zip(*rows)):
-        qm = 0.0
-        for q in col:
-            qm += q
-        qm /= n
+        qm = sum(col) / n
         dq = [q - qm for q in col]                           # centred: no cancellation
-        su = 0.0
-        for u, d in zip(us, dq):
-            su += u * d
-        d1 = su / suu
         r2 = 0.0
         if order == 2:
-            sp = 0.0
-            for p, d in zip(p2, dq):
+            su = sp = 0.0
+            for u, p, d in zip(us, p2, dq):
+                su += u * d
                 sp += p * d
+            d1 = su / suu
             d2 = sp / spp
             for u, p, d in zip(us, p2, dq):
                 r = d - d1 * u - d2 * p
@@ -304,6 +296,10 @@ def fit_polynomial(t_s: Sequence[float], rows: Sequence[Sequence[float]], t0_s: 
             c1[j] = d1 + d2 * k1
             c2[j] = d2
         else:
+            su = 0.0
+            for u, d in zip(us, dq):
+                su += u * d
+            d1 = su / suu
             for u, d in zip(us, dq):
                 r = d - d1 * u
                 r2 += r * r
