@@ -26,59 +26,54 @@ controller clock. Pure: arrays and floats in and out.
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 from typing import Optional, Sequence
 
 import numpy as np
 
 from ..config import Config
-from .ibvs import inv_spd_small
 
-__all__ = ["SampleWindow", "DisturbanceFit", "predict_setpoint", "LoopTiming", "PlanFollower"]
+__all__ = ["SampleWindow", "DisturbanceFit", "fit_polynomial", "predict_setpoint", "LoopTiming",
+           "PlanFollower"]
 
 
 class SampleWindow:
-    """Time-stamped samples (t, x) of a sliding window in one preallocated buffer.
+    """Time-stamped samples (t, x) of a sliding window, oldest first.
 
-    ``t`` (n,) and ``q`` (n, dim) are views of the live samples, oldest first: the disturbance
-    fit reads them as arrays without stacking a list every frame. Appending past the end
-    moves the live window to the front (amortised O(1)); the buffer doubles when full."""
+    Kept as Python floats, ``times`` and ``rows`` (deques of floats and of dim-tuples): the
+    disturbance fit (:func:`fit_polynomial`) reads them as floats every frame, and a
+    preallocated array buffer cost it ~10 numpy calls a frame (writes, views, ``tolist``).
+    ``t`` (n,) and ``q`` (n, dim) build arrays for other readers. ``capacity`` is accepted
+    for the callers of the former buffer; the deques grow as needed."""
 
     def __init__(self, dim: int, capacity: int = 64):
-        self._t = np.empty(capacity)
-        self._q = np.empty((capacity, dim))
-        self._start = 0
-        self._end = 0
+        self.dim = int(dim)
+        self.times: deque[float] = deque()
+        self.rows: deque[tuple] = deque()
 
     def __len__(self) -> int:
-        return self._end - self._start
+        return len(self.times)
 
     @property
     def t(self) -> np.ndarray:
-        return self._t[self._start:self._end]
+        return np.array(self.times, dtype=float)
 
     @property
     def q(self) -> np.ndarray:
-        return self._q[self._start:self._end]
+        return np.array(self.rows, dtype=float).reshape(-1, self.dim)
 
-    def append(self, t: float, x: np.ndarray) -> None:
-        if self._end == len(self._t):
-            n = len(self)
-            if n == len(self._t):                           # full: grow
-                self._t = np.concatenate([self._t, np.empty(n)])
-                self._q = np.concatenate([self._q, np.empty_like(self._q)])
-            else:
-                self._t[:n] = self._t[self._start:self._end]
-                self._q[:n] = self._q[self._start:self._end]
-                self._start, self._end = 0, n
-        self._t[self._end] = t
-        self._q[self._end] = x
-        self._end += 1
+    def append(self, t: float, x) -> None:
+        """Add sample x (an array or dim floats) at t."""
+        self.times.append(float(t))
+        self.rows.append(tuple(x.tolist()) if isinstance(x, np.ndarray) else tuple(map(float, x)))
 
     def drop_before(self, t_min: float, keep: int) -> None:
         """Drop samples older than ``t_min``, but keep at least the newest ``keep``."""
-        while self._end - self._start > keep and self._t[self._start] < t_min:
-            self._start += 1
+        times = self.times
+        while len(times) > keep and times[0] < t_min:
+            times.popleft()
+            self.rows.popleft()
 
 
 class DisturbanceFit:
@@ -98,19 +93,77 @@ class DisturbanceFit:
 
     def reset(self, x0: np.ndarray) -> None:
         """Start afresh at ``x0`` (no samples, no motion, no noise estimate)."""
-        self.rate = np.zeros(self.dim)    # filtered rate of q* (rad/s)
-        self.accel = np.zeros(self.dim)   # its derivative (rad/s^2)
-        self.value = np.array(x0, dtype=float)
+        zeros = [0.0] * self.dim
+        self._set(np.asarray(x0, dtype=float).reshape(self.dim).tolist(), zeros, zeros)
         self.window = SampleWindow(self.dim)
-        self.var: np.ndarray | None = None          # q* measurement noise (rad^2)
+        self._var: list | None = None               # q* measurement noise (rad^2)
         self.t_s: float | None = None               # time of the newest sample
+
+    # value, rate and accel are kept as lists of floats (what the hold law's setpoint tail
+    # reads every frame: floats()) and built into arrays only when asked for.
+
+    def _set(self, value: list, rate: list, accel: list) -> None:
+        self._floats = (value, rate, accel)
+        self._arrays: list = [None, None, None]
+
+    def floats(self) -> tuple[list, list, list]:
+        """(value, rate, accel) as lists of dim floats (rad, rad/s, rad/s^2)."""
+        return self._floats
+
+    def _array(self, i: int) -> np.ndarray:
+        a = self._arrays[i]
+        if a is None:
+            a = self._arrays[i] = np.array(self._floats[i])
+        return a
+
+    def _replace(self, i: int, x) -> None:
+        f = list(self._floats)
+        f[i] = np.asarray(x, dtype=float).reshape(self.dim).tolist()
+        self._set(*f)
+
+    @property
+    def value(self) -> np.ndarray:
+        """q* at the newest sample's time (rad), (dim,)."""
+        return self._array(0)
+
+    @value.setter
+    def value(self, x) -> None:
+        self._replace(0, x)
+
+    @property
+    def rate(self) -> np.ndarray:
+        """The filtered rate of q* (rad/s), (dim,)."""
+        return self._array(1)
+
+    @rate.setter
+    def rate(self, x) -> None:
+        self._replace(1, x)
+
+    @property
+    def accel(self) -> np.ndarray:
+        """Its derivative (rad/s^2), (dim,)."""
+        return self._array(2)
+
+    @accel.setter
+    def accel(self, x) -> None:
+        self._replace(2, x)
+
+    @property
+    def var(self) -> np.ndarray | None:
+        """The smoothed measurement noise of q* per component (rad^2), None before a fit
+        with a spare degree of freedom."""
+        return None if self._var is None else np.array(self._var)
+
+    @var.setter
+    def var(self, v) -> None:
+        self._var = None if v is None else np.asarray(v, dtype=float).tolist()
 
     def clear(self) -> None:
         """Fit afresh from the next sample on (the noise estimate is kept)."""
         self.window = SampleWindow(self.dim)
 
-    def update(self, x: np.ndarray, t_s: float) -> Optional[float]:
-        """Add the sample x (dim,) at t_s and refit. Returns the squared residual of this
+    def update(self, x, t_s: float) -> Optional[float]:
+        """Add the sample x (dim,) (an array or dim floats) at t_s and refit. Returns the squared residual of this
         sample per component (the hold law's guard watches it), None while the window has no
         spare degree of freedom."""
         hist = self.window
@@ -119,42 +172,37 @@ class DisturbanceFit:
         self.t_s = float(t_s)
         n = len(hist)
         if n < 3:
-            self.value = x.copy()
-            self.rate[:] = 0.0
-            self.accel[:] = 0.0
+            zeros = [0.0] * self.dim
+            self._set(list(hist.rows[-1]), zeros, zeros)
             return None
         order = 2 if n >= 5 else 1
-        A = np.empty((n, order + 1))                          # columns 1, tau, tau^2
-        A[:, 0] = 1.0
-        np.subtract(hist.t, t_s, out=A[:, 1])
-        if order == 2:
-            np.multiply(A[:, 1], A[:, 1], out=A[:, 2])
-        Q = hist.q                                            # (n, dim)
-        # Normal equations: a 2x2/3x3 inverse, reused for the standard errors below (cheaper
-        # than lstsq's SVD; the window's tau spread keeps A^T A well conditioned).
-        AtA_inv = inv_spd_small(A.T @ A)
-        coef = AtA_inv @ (A.T @ Q)                            # (order + 1, dim)
-        # Shrink the derivatives by their significance: at rest they are pure measurement
-        # noise, and extrapolating noise over the ~55 ms horizon is what makes cheap servos
-        # jitter. A derivative b with standard error se is scaled by b^2 / (b^2 + 4 se^2):
-        # ~1 while the hand moves, ~0 when it holds still. The noise variance comes from the
-        # fit residuals, smoothed over frames (a 5-sample window alone is too few).
+        value, rate, c2, var_c1, var_c2, rss, r2_last = fit_polynomial(
+            hist.times, hist.rows, self.t_s, order)
         dof = n - (order + 1)
         resid2 = None
+        var = self._var
         if dof > 0:
-            resid = Q - A @ coef
-            var = np.square(resid).sum(0) / dof
-            self.var = var if self.var is None else 0.9 * self.var + 0.1 * var
-            resid2 = float(resid[-1] @ resid[-1]) / self.dim
-        if self.var is not None:
-            se2 = AtA_inv.diagonal()[1:, None] * self.var     # per derivative and component
-            b2 = coef[1:] * coef[1:]
-            coef[1:] *= b2 / (b2 + 4.0 * se2 + 1e-30)
-        self.value = coef[0]
-        self.rate = coef[1]
+            fresh = [v / dof for v in rss]
+            var = fresh if var is None else [0.9 * v + 0.1 * f for v, f in zip(var, fresh)]
+            self._var = var
+            resid2 = r2_last / self.dim
+        if var is not None:
+            # Shrink the derivatives by their significance: at rest they are pure
+            # measurement noise, and extrapolating noise over the ~55 ms horizon is what
+            # makes cheap servos jitter. A derivative b with standard error se is scaled by
+            # b^2 / (b^2 + 4 se^2): ~1 while the hand moves, ~0 when it holds still. The
+            # noise variance comes from the fit residuals, smoothed over frames (a 5-sample
+            # window alone is too few). On floats: 3 components (see fit_polynomial).
+            for j, v in enumerate(var):
+                b = rate[j]
+                b2 = b * b
+                rate[j] = b * (b2 / (b2 + 4.0 * (var_c1 * v) + 1e-30))
+                b = c2[j]
+                b2 = b * b
+                c2[j] = b * (b2 / (b2 + 4.0 * (var_c2 * v) + 1e-30))
         # (A cubic was tried: its extrapolation over the ~55 ms horizon amplifies the servo
         # ripple in q* enough to destabilise the loop; the quadratic is the measured best.)
-        self.accel = 2.0 * coef[2] if order == 2 else np.zeros(self.dim)
+        self._set(value, rate, [2.0 * c for c in c2])           # accel: d^2/dt^2 of c2 tau^2
         return resid2
 
     def predict(self, t_s: float) -> np.ndarray:
@@ -168,7 +216,7 @@ class DisturbanceFit:
         """Take over ``other``'s samples and estimate, shifted by ``offset`` (a change of
         reference between two users of the estimate: the motion carries on, the origin moves)."""
         off = np.asarray(offset, float)
-        self.window = SampleWindow(self.dim, capacity=max(64, len(other.window)))
+        self.window = SampleWindow(self.dim)
         for t, q in zip(other.window.t, other.window.q):
             self.window.append(float(t), q + off)
         self.value = other.value + off
@@ -176,6 +224,90 @@ class DisturbanceFit:
         self.accel = other.accel.copy()
         self.var = None if other.var is None else other.var.copy()
         self.t_s = other.t_s
+
+
+def fit_polynomial(t_s: Sequence[float], rows: Sequence[Sequence[float]], t0_s: float,
+                   order: int) -> tuple[list, list, list, float, float, list, float]:
+    """Least-squares polynomial of order 1 or 2 in tau = t - t0_s through the samples, per
+    component, on Python floats (the fit of :meth:`DisturbanceFit.update`).
+
+    t_s: the sample times (n,) (s), n >= order + 1 and not all equal; rows: the samples, n
+    sequences of dim floats; t0_s: where the polynomial is expanded (the newest time).
+    Returns (c0, c1, c2, var_c1, var_c2, rss, r2_last): the coefficients of 1, tau, tau^2 per
+    component (lists of dim floats; c2 zeros for order 1), the diagonal entries [1, 1] and
+    [2, 2] of (A^T A)^-1 (the variances of c1 and c2 per unit noise; var_c2 0 for order 1),
+    the residual sum of squares per component and the newest sample's (last row's) squared
+    residual summed over the components.
+
+    Why by hand, and how: at 5 samples x 3 components numpy's per-call cost (1-3 us) was
+    most of the fit (~25 calls a frame). And instead of the normal equations in the
+    monomials 1, tau, tau^2 (tau in [-0.1, 0] s: nearly collinear, their 3x3 normal matrix
+    cost up to 7 of the 16 digits of c2), the fit is made in the polynomials orthogonal
+    over the window's own times: 1, u = tau - mean(tau), p2 = u^2 - g u - a with g = sum u^3
+    / sum u^2, a = sum u^2 / n. Each coefficient is then one projection, d = sum p (q - mean
+    q) / sum p^2, and the monomial coefficients at tau = 0 (u0 = -mean tau) follow: c2 = d2,
+    c1 = d1 + d2 (2 u0 - g), c0 = mean q + d1 u0 + d2 p2(u0); the projections are
+    uncorrelated, so var_c1 = 1 / sum u^2 + (2 u0 - g)^2 / sum p2^2 and var_c2 = 1 / sum
+    p2^2. tests/control/test_disturbance.py holds this to an exact rational least-squares
+    fit and to the former numpy normal equations.
+    """
+    n = len(t_s)
+    dim = len(rows[0])
+    tau = [t - t0_s for t in t_s]
+    m = sum(tau) / n            # (sum(): the same left-to-right double sum as a loop, in C)
+    us = [v - m for v in tau]
+    suu = 0.0
+    suuu = 0.0
+    for u in us:
+        u2 = u * u
+        suu += u2
+        suuu += u2 * u
+    u0 = -m
+    var_c1 = 1.0 / suu
+    var_c2 = 0.0
+    if order == 2:
+        g = suuu / suu
+        a = suu / n
+        p2 = [u * u - g * u - a for u in us]
+        spp = 0.0
+        for p in p2:
+            spp += p * p
+        k1 = 2.0 * u0 - g                                    # d p2 / du at u0
+        p2_0 = u0 * u0 - g * u0 - a
+        var_c1 += k1 * k1 / spp
+        var_c2 = 1.0 / spp
+    c0, c1, c2, rss = [0.0] * dim, [0.0] * dim, [0.0] * dim, [0.0] * dim
+    r2_last = 0.0
+    for j, col in enumerate(zip(*rows)):
+        qm = sum(col) / n
+        dq = [q - qm for q in col]                           # centred: no cancellation
+        r2 = 0.0
+        if order == 2:
+            su = sp = 0.0
+            for u, p, d in zip(us, p2, dq):
+                su += u * d
+                sp += p * d
+            d1 = su / suu
+            d2 = sp / spp
+            for u, p, d in zip(us, p2, dq):
+                r = d - d1 * u - d2 * p
+                r2 += r * r
+            c0[j] = qm + d1 * u0 + d2 * p2_0
+            c1[j] = d1 + d2 * k1
+            c2[j] = d2
+        else:
+            su = 0.0
+            for u, d in zip(us, dq):
+                su += u * d
+            d1 = su / suu
+            for u, d in zip(us, dq):
+                r = d - d1 * u
+                r2 += r * r
+            c0[j] = qm + d1 * u0
+            c1[j] = d1
+        rss[j] = r2
+        r2_last += r * r                                     # r: the last row's residual
+    return c0, c1, c2, var_c1, var_c2, rss, r2_last
 
 
 def predict_setpoint(q_prev: Sequence[float], rate_prev: Sequence[float],
