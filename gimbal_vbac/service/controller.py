@@ -159,6 +159,20 @@ class Controller:
         self._stop = asyncio.Event()
         self._commands: deque[tuple[Command, asyncio.Future]] = deque()
         self._executor = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="grab")
+        self._init_loop_state(cfg, link)
+        # control modes (docs/modes.md): the mode controllers work on capture pixels
+        size = tuple(int(v) for v in source.size)
+        self.camera_capture = camera if tuple(camera.size) == size else camera.scaled_to(*size)
+        self.modes = ModeRunner(self, self.camera_capture)
+        self._snap = Telemetry(state=self.state, gains=self.core.gains, law=self.core.law,
+                               joint_lower_deg=cfg.kinematics.joint_lower_deg,
+                               joint_upper_deg=cfg.kinematics.joint_upper_deg,
+                               q_deg=tuple(cfg.kinematics.home_deg),
+                               image_size=self.tracker.down.processing_size)
+
+    def _init_loop_state(self, cfg: Config, link: Optional[SerialLink]) -> None:
+        """The loop's bookkeeping: frame timing, camera and link health, the fault and resume
+        state, latency and preview windows, the firmware clock."""
         self._t_prev_capture: Optional[float] = None
         self._last_frame_t: Optional[float] = None
         self._camera_ok = True
@@ -188,15 +202,6 @@ class Controller:
         self._index_prev = -1
         self._move_to: Optional[np.ndarray] = None    # move_joints target (state HOME)
         self._last_image: Optional[np.ndarray] = None
-        # control modes (docs/modes.md): the mode controllers work on capture pixels
-        size = tuple(int(v) for v in source.size)
-        self.camera_capture = camera if tuple(camera.size) == size else camera.scaled_to(*size)
-        self.modes = ModeRunner(self, self.camera_capture)
-        self._snap = Telemetry(state=self.state, gains=self.core.gains, law=self.core.law,
-                               joint_lower_deg=cfg.kinematics.joint_lower_deg,
-                               joint_upper_deg=cfg.kinematics.joint_upper_deg,
-                               q_deg=tuple(cfg.kinematics.home_deg),
-                               image_size=self.tracker.down.processing_size)
 
     # ------------------------------------------------------------------ handle API
 

@@ -201,28 +201,8 @@ async def simulate(cfg: Config, *, faults: Optional[FaultPlan] = None,
             controller.modes.dct_reference = world.render(0.0, q_home, index=0)
         plant.bind(controller)
         run = await _run(controller, cfg, plant, server, progress)
-        stats, wall = run.stats, run.wall_s
-        report = build_report(cfg, truth_summary=_truth_summary(world, truth), t_first_lock_s=truth.t_ref_s,
-                              stats=stats, frames_dropped_source=plant.source.stats.dropped,
-                              setpoints_sent=plant.link.stats().setpoints_sent,
-                              final_state=controller.state.value, sim_s=run.sim_s,
-                              stopped_by=run.stopped_by)
-        report.update(scenario.report())
-        report.update(guard_report(controller.core.law_impl))
-        report["frames_stale"] = stats.frames_stale
-        report["camera_freezes"] = stats.camera_freezes
-        report["firmware_failsafes"] = stats.firmware_failsafes
-        report["recover_timeouts"] = stats.recover_timeouts
-        report["plant"] = world.plant.to_dict()
-        if injected:
-            err = truth.errors()
-            t_q = np.array([t for t, _ in joints])
-            q = np.array([q for _, q in joints]) if joints else np.zeros((0, 3))
-            report["injected"] = injected_report(injected, controller.state_log,
-                                                 controller.events, err["t_s"],
-                                                 err["error_deg"], t_q, q, cfg.sim.duration_s)
-        # the law's online estimate of the loop timing, and the plant file it is compared with
-        report["loop_estimate"] = controller.loop_estimate_report()
+        wall = run.wall_s
+        report = _report(cfg, world, plant, controller, truth, scenario, run, injected, joints)
     finally:
         views_dir.cleanup()
     if cfg.sim.realtime:
@@ -233,6 +213,35 @@ async def simulate(cfg: Config, *, faults: Optional[FaultPlan] = None,
     states = [(t, st) for t, st, _ in controller.state_log]
     return SimResult(report, err["t_s"], err["error_deg"], states, controller, wall,
                      sim_s=run.sim_s, interrupted=bool(report["interrupted"]))
+
+
+def _report(cfg: Config, world: SimWorld, plant, controller: Controller, truth: PointingErrorLog,
+            scenario: ModeScenario, run, injected: Optional[list], joints: list) -> dict:
+    """The sim report of a finished run: the ground truth, the controller's counters, the
+    mode's figures, the guard, the plant, the injected faults and the loop estimate."""
+    stats = run.stats
+    report = build_report(cfg, truth_summary=_truth_summary(world, truth), t_first_lock_s=truth.t_ref_s,
+                          stats=stats, frames_dropped_source=plant.source.stats.dropped,
+                          setpoints_sent=plant.link.stats().setpoints_sent,
+                          final_state=controller.state.value, sim_s=run.sim_s,
+                          stopped_by=run.stopped_by)
+    report.update(scenario.report())
+    report.update(guard_report(controller.core.law_impl))
+    report["frames_stale"] = stats.frames_stale
+    report["camera_freezes"] = stats.camera_freezes
+    report["firmware_failsafes"] = stats.firmware_failsafes
+    report["recover_timeouts"] = stats.recover_timeouts
+    report["plant"] = world.plant.to_dict()
+    if injected:
+        err = truth.errors()
+        t_q = np.array([t for t, _ in joints])
+        q = np.array([q for _, q in joints]) if joints else np.zeros((0, 3))
+        report["injected"] = injected_report(injected, controller.state_log,
+                                             controller.events, err["t_s"],
+                                             err["error_deg"], t_q, q, cfg.sim.duration_s)
+    # the law's online estimate of the loop timing, and the plant file it is compared with
+    report["loop_estimate"] = controller.loop_estimate_report()
+    return report
 
 
 def _ground_truth_hook(world: SimWorld, plant, truth: PointingErrorLog, scenario: ModeScenario,
