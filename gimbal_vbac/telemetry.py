@@ -100,6 +100,10 @@ class Telemetry:
     est_converged: bool = False                      # the last evaluation confirmed the estimate
     est_updates: int = 0                             # times the estimate moved
     plant_drift: str = ""                            # one line while off the plant file, else ""
+    # the feed-forward guard (docs/control.md, "Robustness"): the prediction level it runs
+    # ('full', 'rate', 'none', 'proportional'; "" for another law) and its changes so far
+    law_level: str = ""
+    guard_events: int = 0
 
     def to_json(self, *, with_points: bool = True, with_preview: bool = False) -> dict[str, Any]:
         """JSON-able dict (arrays as nested lists, rounded to keep socket lines short)."""
@@ -128,6 +132,7 @@ class Telemetry:
             "est_servo_natural_hz": _r(self.est_servo_natural_hz, 3),
             "est_converged": self.est_converged, "est_updates": self.est_updates,
             "plant_drift": self.plant_drift,
+            "law_level": self.law_level, "guard_events": self.guard_events,
         }
         if with_points:
             out["points_px"] = _pts(self.points_px)
@@ -177,6 +182,8 @@ class Telemetry:
             est_servo_natural_hz=_f(d.get("est_servo_natural_hz")),
             est_converged=bool(d.get("est_converged", False)),
             est_updates=int(d.get("est_updates", 0)),
+            law_level=str(d.get("law_level", "")),
+            guard_events=int(d.get("guard_events", 0)),
             plant_drift=str(d.get("plant_drift", "")),
         )
 

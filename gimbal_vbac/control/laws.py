@@ -122,20 +122,33 @@ class FeedforwardLaw:
     def set_params(self, ff) -> None:
         """Take new control.feedforward values (a FeedForwardConfig) while running: the
         estimator's window follows filter_hz from the next frame on; a new timing model from
-        the operator becomes the guard's arm (and the estimator's starting point)."""
+        the operator becomes the guard's arm (and the estimator's starting point), at the
+        level it runs, a divergence seen so far kept; the guard switched on starts at
+        START_LEVEL; gains or the filter alone leave the guard as it is."""
         self.filter_hz = ff.filter_hz
         self.disturbance.filter_hz = ff.filter_hz
         self.latency_compensation = ff.latency_compensation
         self.actuation_delay_s = ff.actuation_delay_s
         self.correction_gain = ff.correction_gain
         self.estimate_timing = ff.estimate_timing
-        self.guard_enabled = ff.guard
-        self.config_model = TimingModel(ff.camera_latency_s, ff.servo_lag_s, ff.servo_natural_hz,
-                                        ff.servo_damping)
+        was_enabled, self.guard_enabled = self.guard_enabled, ff.guard
+        model = TimingModel(ff.camera_latency_s, ff.servo_lag_s, ff.servo_natural_hz,
+                            ff.servo_damping)
+        if model == self.config_model and ff.guard == was_enabled:
+            return        # gains or the filter only: the guard's arm and its history stay
+        self.config_model = model
         self.estimator.latency_s, self.estimator.lag_s = ff.camera_latency_s, ff.servo_lag_s
         self.estimator.second_order = ff.servo_natural_hz is not None
-        self.guard = TrialGuard(self.guard.incumbent.level if ff.guard else self.FULL,
-                                self.config_model)
+        if not ff.guard:
+            self.guard = TrialGuard(self.FULL, model)
+        elif not was_enabled:                       # switched on: as a new law starts
+            self.guard = TrialGuard(self.START_LEVEL, model)
+        else:
+            # a new timing model from the operator: the arm's level stays, and so does what
+            # the plant has shown (a divergence is the plant's, not the model's)
+            diverged = self.guard.diverged
+            self.guard = TrialGuard(self.guard.incumbent.level, model)
+            self.guard.diverged = diverged
         self._apply_pending = True
 
     def reset(self, q_cmd_rad: np.ndarray) -> None:

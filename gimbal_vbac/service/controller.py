@@ -1016,16 +1016,19 @@ class Controller:
             self.notifier.update(self._snap)
 
     def _estimate_telemetry(self) -> dict:
+        law = self.core.law_impl
+        guard = {"law_level": law.level_name, "guard_events": law.guard_event_count} \
+            if hasattr(law, "guard_event_count") else {}
         est = self.core.loop_estimate()
         if est is None:
-            return {}
+            return guard
         e, converged = est
         return {"est_camera_latency_ms": e.camera_latency_s * 1e3,
                 "est_servo_lag_ms": e.servo_lag_s * 1e3,
                 "est_servo_natural_hz": e.servo_natural_hz if e.servo_natural_hz is not None
                 else math.nan,
                 "est_converged": converged, "est_updates": e.updates,
-                "plant_drift": self._drift.text if self._drift is not None else ""}
+                "plant_drift": self._drift.text if self._drift is not None else "", **guard}
 
     def _link_status(self) -> LinkStatus:
         if self.link is None:

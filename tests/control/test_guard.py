@@ -174,3 +174,30 @@ def test_restart_keeps_the_chosen_arm_and_measures_afresh():
     # a new lock: no trial until the warm-up passed (nothing above FULL to try anyway), and
     # no emergency against a baseline of the previous lock
     assert run(g, lambda arm, t: 1.5, 3.4, t0=3.0) == []
+
+
+def test_live_tuning_keeps_what_the_guard_has_learned():
+    """set_feedforward while running (FeedforwardLaw.set_params): a gain or the filter alone
+    leaves the guard as it is; a new timing model keeps the level and a divergence seen; the
+    guard switched off runs the full level, switched on again starts at the rate level."""
+    import dataclasses
+
+    from gimbal_vbac.config import SIM_CONFIG, load_config
+    from gimbal_vbac.control.laws import FeedforwardLaw
+
+    cfg = load_config(SIM_CONFIG)
+    ff = cfg.control.feedforward
+    law = FeedforwardLaw(cfg)
+    law.guard.incumbent = law.guard.arm = Arm(NONE, law.config_model)
+    law.guard.diverged = True
+    guard = law.guard
+    law.set_params(dataclasses.replace(ff, correction_gain=25.0, filter_hz=3.0))
+    assert law.guard is guard and law.correction_gain == 25.0
+    assert law.disturbance.filter_hz == 3.0
+    law.set_params(dataclasses.replace(ff, servo_lag_s=0.03))
+    assert law.guard is not guard and law.guard.diverged
+    assert law.guard.incumbent == Arm(NONE, TimingModel(ff.camera_latency_s, 0.03))
+    law.set_params(dataclasses.replace(ff, servo_lag_s=0.03, guard=False))
+    assert law.level == FeedforwardLaw.FULL
+    law.set_params(dataclasses.replace(ff, servo_lag_s=0.03, guard=True))
+    assert law.level == FeedforwardLaw.START_LEVEL and not law.guard.diverged

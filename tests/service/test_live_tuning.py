@@ -72,6 +72,11 @@ def test_a_feedforward_gain_changed_in_a_running_sim_changes_the_law_output():
     assert {"filter_hz", "latency_compensation", "camera_latency_s", "actuation_delay_s",
             "transport_delay_s", "servo_lag_s", "correction_gain"} <= set(snap.law_params)
     assert Telemetry.from_json(snap.to_json()).law_params == snap.law_params
+    # the guard's level and its changes are in telemetry (the UI and socket clients see a
+    # step-down); a 3 s run starts at the rate level
+    back = Telemetry.from_json(snap.to_json())
+    assert snap.law_level in ("rate", "full") and back.law_level == snap.law_level
+    assert back.guard_events == snap.guard_events >= 0
 
 
 def test_set_pid_changes_only_the_keys_given():
