@@ -220,10 +220,15 @@ def test_udev_parser_rejects_bad_lines(tmp_path):
 def _udev_parse_messages(rules_dir: Path) -> str:
     """udev's own rule parser on the files in ``rules_dir``, for udev < 254 (no `udevadm
     verify`): `udevadm test` reads every rules directory, so the files are bind-mounted on
-    /run/udev/rules.d in a private mount namespace (root; nothing on the system changes).
-    Returns its log: each problem is a line ``/run/udev/rules.d/FILE:LINE message``."""
+    /run/udev/rules.d in a private mount namespace (root; the bind mount is gone with the
+    namespace, /run/udev/rules.d may be left as an empty directory). Returns its log: each
+    problem is a line ``/run/udev/rules.d/FILE:LINE message``; None where the namespace
+    cannot be made (not root)."""
     script = ("mkdir -p /run/udev/rules.d && mount --bind \"$0\" /run/udev/rules.d && "
               "udevadm test --action=add /sys/class/tty/tty0")
+    probe = subprocess.run(["unshare", "-m", "true"], capture_output=True, timeout=60)
+    if probe.returncode != 0:
+        return None
     proc = subprocess.run(["unshare", "-m", "sh", "-c", script, str(rules_dir)],
                           capture_output=True, text=True, timeout=120)
     return proc.stdout + proc.stderr
@@ -237,15 +242,20 @@ def test_udevadm_verify(tmp_path):
                               timeout=60)
         assert proc.returncode == 0, proc.stdout + proc.stderr
         return
-    # udev 252 (Debian 12): its parser through `udevadm test`, held to a broken copy first
+    # udev 252 (Debian 12): its parser through `udevadm test`, held to a broken copy first.
+    # Under its own name: an installed /etc/udev/rules.d/99-gimbal-vbac.rules (tools/install.sh)
+    # would override a /run copy of the same name, and udev would skip ours.
+    name = "99-gimbal-vbac-under-test.rules"
     good, bad = tmp_path / "good", tmp_path / "bad"
     good.mkdir(), bad.mkdir()
-    shutil.copy(RULES, good / RULES.name)
-    (bad / RULES.name).write_text(RULES.read_text() + 'SUBSYSTEM=="tty", BOGUSKEY="x"\n')
+    shutil.copy(RULES, good / name)
+    (bad / name).write_text(RULES.read_text() + 'SUBSYSTEM=="tty", BOGUSKEY="x"\n')
     log_bad = _udev_parse_messages(bad)
-    assert f"Reading rules file: /run/udev/rules.d/{RULES.name}" in log_bad, log_bad[-2000:]
-    assert f"/run/udev/rules.d/{RULES.name}:" in log_bad and "BOGUSKEY" in log_bad, log_bad[-2000:]
+    if log_bad is None:
+        pytest.skip("udev < 254 and no private mount namespace (needs root) to run its parser")
+    assert f"Reading rules file: /run/udev/rules.d/{name}" in log_bad, log_bad[-2000:]
+    assert f"/run/udev/rules.d/{name}:" in log_bad and "BOGUSKEY" in log_bad, log_bad[-2000:]
     log_good = _udev_parse_messages(good)
-    assert f"Reading rules file: /run/udev/rules.d/{RULES.name}" in log_good
-    problems = [ln for ln in log_good.splitlines() if ln.startswith(f"/run/udev/rules.d/{RULES.name}:")]
+    assert f"Reading rules file: /run/udev/rules.d/{name}" in log_good
+    problems = [ln for ln in log_good.splitlines() if ln.startswith(f"/run/udev/rules.d/{name}:")]
     assert problems == [], problems
