@@ -62,9 +62,11 @@ class TrialGuard:
     The incumbent's error is a running mean (INCUMBENT_TAU_S). After WAIT_S at an arm (doubled
     for a candidate each time it lost, up to WAIT_MAX_S) a candidate is tried for TRIAL_S (the
     first after a lock, the climb to the full level, for FIRST_TRIAL_S): one level more
-    aggressive (the full level only while the law says its timing is known: ``full_ok``),
-    or the estimator's timing when it differs from the arm's by more than
-    MODEL_REL. It replaces the incumbent when its mean error is lower by MARGIN. Two
+    aggressive (a trial of the full level is started only while the law says its timing is
+    known, ``full_ok``; a full incumbent is not demoted when that changes, only by its error),
+    or the estimator's timing when it differs from the arm's by more than MODEL_REL (when
+    the law passes a proposal: FeedforwardLaw.TRY_ESTIMATED_TIMING). A trial's first
+    TRIAL_SETTLE_S is not judged (frames in flight from the previous arm). It replaces the incumbent when its mean error is lower by MARGIN. Two
     emergencies, both only above EMERGENCY_FLOOR_RAD over FAST_TAU_S: a trial whose error
     exceeds TRIAL_RATIO times the incumbent's mean ends at once; an incumbent whose error
     exceeds DIVERGE_RATIO times its own best mean (since it became the incumbent), and

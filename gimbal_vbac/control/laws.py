@@ -79,11 +79,14 @@ class FeedforwardLaw:
 
     Robust to a plant it does not know exactly (docs/control.md, "Robustness"): a guard
     (:class:`TrialGuard`) runs the law at one *arm* -- a prediction level and a timing model --
-    and measures the image error it leaves. It tries a more aggressive level, or the timing
-    the online estimator proposes (:class:`~gimbal_vbac.control.loop_estimate.LoopEstimator`:
-    camera latency and servo response from the tracking residual), for a trial while; keeps
-    it when the measured error is clearly lower, goes back (and waits twice as long before
-    the next try) when not, and steps down at once when the error blows up. Levels, most
+    and measures the image error it leaves. It starts at the rate level and tries the full one
+    for a trial while, but starts a trial only while the online estimate
+    (:class:`~gimbal_vbac.control.loop_estimate.LoopEstimator`: camera latency and servo
+    response from the tracking residual) confirms the config's timing (:meth:`_full_ok`); it
+    keeps the trial when the measured error is clearly lower, goes back (and waits twice as
+    long before the next try) when not, and steps down at once when the error blows up, for
+    good once an incumbent diverged. (Trials of the estimator's own timing are supported by
+    the guard and switched off here, TRY_ESTIMATED_TIMING.) Levels, most
     aggressive first (:data:`LEVELS`): full (rate, acceleration, the firmware's
     extrapolation) -> rate only -> none -> the proportional law. Every change is a guard
     event (logged, counted, in telemetry and the sim report).

@@ -80,6 +80,7 @@ class FreezeDetector:
     """
 
     STRIDE = 16
+    MIN_FRAMES = 4
 
     def __init__(self, window_s: float = 0.2, min_motion_rad: float = math.radians(1.5),
                  still_px: float = 0.05):
@@ -118,7 +119,9 @@ class FreezeDetector:
         while len(m) > 2 and m[1][0] <= t_s - self.window_s:
             m.popleft()
         t0, q0, c0 = m[0]
-        if t_s - t0 >= self.window_s:
+        # at least MIN_FRAMES in the window: after a gap in the frames (a stalled host) two
+        # frames alone would be the two-ends comparison again
+        if t_s - t0 >= self.window_s and len(m) >= self.MIN_FRAMES:
             moved = float(np.max(np.abs(m[-1][1] - q0)))
             # the centroid's largest excursion from the window's start over every frame of
             # the window: a live hold loop's centroid can come back to within 0.05 px of where

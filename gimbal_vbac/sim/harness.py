@@ -207,6 +207,9 @@ class FaultPlan:
                                  f"(e.g. {kind}@3+1)") from None
             if not (math.isfinite(t) and t >= 0 and math.isfinite(dur) and dur >= 0):
                 raise ValueError(f"{spec!r}: expected T >= 0 and DUR >= 0 s")
+            if field == "reset" and plus:
+                raise ValueError(f"{spec!r}: {kind} is an instant, expected {kind}@T "
+                                 f"without +DUR")
             if field != "reset" and dur <= 0:
                 raise ValueError(f"{spec!r}: {kind} needs a duration > 0 s")
             fields.setdefault(field, []).append((t, dur))

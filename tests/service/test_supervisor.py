@@ -49,3 +49,14 @@ def test_no_servo_motion_no_motion_fault():
     det = FreezeDetector(window_s=0.2)
     still = np.array([320.0, 240.0])
     assert feed(det, lambda t: still, lambda t: np.zeros(3), n=90) is None
+
+
+def test_two_frames_across_a_gap_are_not_a_window():
+    """Frames 0.3 s apart (a stalled host): the centroid happens to be where it was and the
+    servos moved; two frames are not a window of stillness (MIN_FRAMES)."""
+    det = FreezeDetector(window_s=0.2)
+    rng = np.random.default_rng(1)
+    img = lambda: rng.integers(0, 255, (480, 640), dtype=np.uint8)  # noqa: E731
+    c = np.array([320.0, 240.0])
+    assert not det.observe(0.0, img(), np.zeros(3), c)
+    assert not det.observe(0.3, img(), np.full(3, math.radians(5.0)), c + 0.01)

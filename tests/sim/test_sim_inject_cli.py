@@ -22,6 +22,7 @@ def sim(*args):
     (["--inject", "camera-unplug@soon"], "'camera-unplug@soon': expected T and DUR in simulated seconds"),
     (["--inject", "camera-unplug@-1+1"], "expected T >= 0 and DUR >= 0 s"),
     (["--inject", "camera-freeze@1+0"], "camera-freeze needs a duration > 0 s"),
+    (["--inject", "firmware-reset@1+1"], "firmware-reset is an instant, expected firmware-reset@T"),
     (["--duration", "2", "--inject", "serial-unplug@1.5+1"], "ends after the run"),
     (["--realtime", "--inject", "camera-unplug@1+1"], "--inject: the virtual clock only"),
 ])
