@@ -789,7 +789,9 @@ class Controller:
 
     def cmd_set_feedforward(self, args: dict) -> CommandResult:
         """Live tuning of control.feedforward: the law's own values, the latency model of
-        the core's servo estimate, and the config the modes and clock sync read."""
+        the core's servo estimate, and the config the modes and clock sync read (the modes'
+        horizon reads it per frame; a mode controller already built keeps the filter_hz of
+        its disturbance fit until the next mode starts)."""
         ff = dataclasses.replace(self.cfg.control.feedforward, **args)
         self.cfg = self.modes.cfg = replace_in(self.cfg, "control.feedforward", ff)
         self.core.camera_latency_s = ff.camera_latency_s
