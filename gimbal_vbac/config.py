@@ -1061,6 +1061,11 @@ def _check_control(cfg: Config) -> list[tuple[str, str]]:
                     f"{GAIN_PER_FRAME_MAX:g} at {cfg.camera.fps:g} Hz: more than a quarter of "
                     f"the error corrected per frame risks an unstable loop; docs/ui.md), "
                     f"got {g.lambda0:g}"))
+    if cfg.control.pid.kp > lam_max:         # the PID's P part closes the same delayed loop
+        out.append(("control.pid.kp",
+                    f"expected a value <= {lam_max:g} (kp / camera.fps <= "
+                    f"{GAIN_PER_FRAME_MAX:g} at {cfg.camera.fps:g} Hz, as lambda0; docs/ui.md), "
+                    f"got {cfg.control.pid.kp:g}"))
     return out
 
 

@@ -265,6 +265,15 @@ def _section_args(cls: type, section: str) -> Schema:
         if loader.errors:
             field, _, message = loader.errors[0][len(source) + 2:].partition(": ")
             raise RequestError(field, message)
+        if cls is PidConfig and "kp" in args:
+            # the PID's proportional part closes the same delayed loop as the P law's lambda:
+            # the same stability bound (docs/ui.md, "Gain limits")
+            fps = cfg.camera.fps if cfg is not None else _config.CameraConfig().fps
+            kp_max = _config.gain_limit_per_s(fps)
+            if value.kp > kp_max:
+                raise RequestError("args.kp", f"expected a value <= {kp_max:g} (kp / camera.fps"
+                                              f" <= {_config.GAIN_PER_FRAME_MAX:g} at {fps:g} "
+                                              f"Hz, as lambda0), got {value.kp:g}")
         return {k: getattr(value, k) for k in args}
     return check
 

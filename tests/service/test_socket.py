@@ -500,4 +500,21 @@ def test_gain_bound_follows_the_configured_frame_rate():
         parse_request(gains(6), slow)
     assert COMMANDS[CommandKind.SET_GAINS].validate(
         {"lambda0": 5, "lambda_inf": 1, "slope": 10}, slow)["lambda0"] == 5
+
+
+def test_pid_kp_is_held_to_the_same_bound():
+    """set_pid's kp closes the same delayed loop as lambda0: kp <= 0.25 * camera.fps (the
+    config file's control.pid.kp too: tests/test_bad_inputs.py); ki alone is not bounded."""
+    from gimbal_vbac.config import Config, CalibrationConfig, replace_in
+    from gimbal_vbac.service.commands import COMMANDS
+    base = Config(calibration=CalibrationConfig(file=""))
+    spec = COMMANDS[CommandKind.SET_PID]
+    assert spec.validate({"kp": 11.25}, base) == {"kp": 11.25}
+    with pytest.raises(RequestError) as exc:
+        spec.validate({"kp": 12.0}, base)
+    assert exc.value.field == "args.kp" and "expected a value <= 11.25 (kp / camera.fps" in \
+        exc.value.message
+    with pytest.raises(RequestError, match="expected a value <= 5 "):
+        spec.validate({"kp": 6.0}, replace_in(base, "camera.fps", 20.0))
+    assert spec.validate({"ki": 500.0}, base) == {"ki": 500.0}
     assert State.FAULT not in COMMANDS[CommandKind.SET_GAINS].states
