@@ -67,6 +67,9 @@ class LoopEstimator:
     LAG_FACTORS = (0.5, 0.75, 1.0, 1.3, 1.7, 2.2)
     FINE_FACTORS = (0.9, 0.95, 1.0, 1.05, 1.1)
     MIN_IMPROVEMENT = 0.08       # a candidate must beat the estimate by 8 % to move it
+    # commands kept beyond the window while no frames are observed (a mode driving), s: more
+    # than _trim's 0.2 s, so that with frames _trim alone decides
+    IDLE_HISTORY_MARGIN_S = 1.2
     SETTLE_S = 0.1               # replayed servo state settles from its assumed start
     ADOPT = 1.0                  # move this fraction of the way to the best per update
     DAMPING = 0.7                # zeta of the second-order candidates (hobby servos: 0.5-0.9)
@@ -115,9 +118,9 @@ class LoopEstimator:
         each a (3,) array or a 3-tuple of floats."""
         self._cmds.append((float(t_act_s), _held(q_rad), _held(rate_rad_s)))
         # While a mode drives, frames are not observed (a mode's q* is not the law's) but the
-        # controller still reports every write: the history must not grow. The bound is looser
-        # than _trim's (a second more), so while frames are observed _trim alone decides.
-        while len(self._cmds) > 1 and self._cmds[1][0] < t_act_s - self.window_s - 1.2:
+        # controller still reports every write: the history must not grow.
+        while len(self._cmds) > 1 and \
+                self._cmds[1][0] < t_act_s - self.window_s - self.IDLE_HISTORY_MARGIN_S:
             self._cmds.popleft()
 
     def _trim(self, t_now: float) -> None:

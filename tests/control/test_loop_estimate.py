@@ -375,8 +375,9 @@ def test_command_history_stays_bounded_without_frames():
     for k in range(45 * 600):
         est.commanded(k * dt, np.zeros(3), np.zeros(3))
     span = est._cmds[-1][0] - est._cmds[0][0]
-    assert span <= est.window_s + 1.2 + dt
-    assert len(est._cmds) <= (est.window_s + 1.2) / dt + 2
+    keep = est.window_s + LoopEstimator.IDLE_HISTORY_MARGIN_S
+    assert span <= keep + dt
+    assert len(est._cmds) <= keep / dt + 2
 
 
 def test_a_history_of_float_tuples_scores_as_one_of_arrays():
