@@ -1061,7 +1061,9 @@ def _check_control(cfg: Config) -> list[tuple[str, str]]:
                     f"{GAIN_PER_FRAME_MAX:g} at {cfg.camera.fps:g} Hz: more than a quarter of "
                     f"the error corrected per frame risks an unstable loop; docs/ui.md), "
                     f"got {g.lambda0:g}"))
-    if cfg.control.pid.kp > lam_max:         # the PID's P part closes the same delayed loop
+    # the PID's P part closes the same delayed loop; checked where that law runs (the default
+    # kp of 6 would refuse any config below 24 fps that does not use the PID at all)
+    if cfg.control.law == "pid" and cfg.control.pid.kp > lam_max:
         out.append(("control.pid.kp",
                     f"expected a value <= {lam_max:g} (kp / camera.fps <= "
                     f"{GAIN_PER_FRAME_MAX:g} at {cfg.camera.fps:g} Hz, as lambda0; docs/ui.md), "

@@ -150,7 +150,7 @@ def test_config_gain_beyond_the_stability_bound(tmp_path):
 
 
 def test_config_pid_kp_beyond_the_stability_bound(tmp_path):
-    p = config_for(tmp_path, SIM_CAL, "control: {pid: {kp: 50}}\n")
+    p = config_for(tmp_path, SIM_CAL, "control: {law: pid, pid: {kp: 50}}\n")
     assert_one_line_exit_2(gimbal("config", "check", str(p)), "control.pid.kp",
                            "expected a value <= 11.25 (kp / camera.fps")
 
