@@ -66,7 +66,8 @@ class TrialGuard:
     known, ``full_ok``; a full incumbent is not demoted when that changes, only by its error),
     or the estimator's timing when it differs from the arm's by more than MODEL_REL (when
     the law passes a proposal: FeedforwardLaw.TRY_ESTIMATED_TIMING). A trial's first
-    TRIAL_SETTLE_S is not judged (frames in flight from the previous arm). It replaces the incumbent when its mean error is lower by MARGIN. Two
+    TRIAL_SETTLE_S is not judged (frames in flight from the previous arm). It replaces the
+    incumbent when its mean error is lower by MARGIN. Two
     emergencies, both only above EMERGENCY_FLOOR_RAD over FAST_TAU_S: a trial whose error
     exceeds TRIAL_RATIO times the incumbent's mean ends at once; an incumbent whose error
     exceeds DIVERGE_RATIO times its own best mean (since it became the incumbent), and
@@ -101,7 +102,7 @@ class TrialGuard:
         self.incumbent = Arm(level, model)
         self.arm = self.incumbent
         self._losses: dict[tuple, int] = {}
-        self.diverged = False             # an incumbent has diverged (and stepped down) since the start
+        self.diverged = False         # an incumbent diverged (and stepped down) since the start
         self.restart()
 
     # After a diverging incumbent stepped down, no more trials: on the plant box (docs/control.md,
