@@ -14,7 +14,7 @@ import math
 import os
 import subprocess
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 import yaml
 
@@ -180,6 +180,16 @@ def candidate(path: str | os.PathLike, values: Mapping[str, Any],
 
     Blocking (reads the file): call it from a worker thread.
     """
+    return edited_candidate(path, lambda text: edit_section_text(text, section, values),
+                            GainEditError, f"{'.'.join(section)} in this file",
+                            "edit it by hand")
+
+
+def edited_candidate(path: str | os.PathLike, edit: Callable[[str], str],
+                     edit_error: type[Exception], what: str, remedy: str) -> tuple[str, Config]:
+    """Read the file, apply ``edit`` to its text and load the result with the config loader:
+    (new text, config), or ConfigError naming the file (cannot read; ``edit_error`` or bad
+    YAML: "cannot edit {what} ({why}); {remedy}"; the loader's own lines)."""
     p = Path(path)
     source = str(path)
     try:
@@ -187,13 +197,11 @@ def candidate(path: str | os.PathLike, values: Mapping[str, Any],
     except OSError as exc:
         raise ConfigError([f"{source}: cannot read: {exc.strerror or exc}"]) from None
     try:
-        new_text = edit_section_text(text, section, values)
+        new_text = edit(text)
         data = yaml.load(new_text, Loader=_UniqueKeyLoader)
-    except (GainEditError, yaml.YAMLError) as exc:
-        raise ConfigError([f"{source}: cannot edit {'.'.join(section)} in this file ({exc}); "
-                           f"edit it by hand"]) from None
-    cfg = parse_config(data, source, p.resolve().parent)
-    return new_text, cfg
+    except (edit_error, yaml.YAMLError) as exc:
+        raise ConfigError([f"{source}: cannot edit {what} ({exc}); {remedy}"]) from None
+    return new_text, parse_config(data, source, p.resolve().parent)
 
 
 def write_atomic(path: str | os.PathLike, text: str) -> None:

@@ -12,14 +12,13 @@ from __future__ import annotations
 
 import dataclasses
 import os
-from pathlib import Path
 from typing import Any, Mapping
 
 import yaml
 
-from ..config import Config, ConfigError, ServoConfig, _UniqueKeyLoader, parse_config
+from ..config import Config, ServoConfig, _UniqueKeyLoader
 from ..fileio import atomic_write
-from .config_edit import yaml_scalar
+from .config_edit import edited_candidate, yaml_scalar
 
 __all__ = ["ServoEditError", "edit_servos_text", "servos_candidate", "save_servos"]
 
@@ -98,19 +97,8 @@ def edit_servos_text(text: str, servos: Mapping[int, Mapping[str, Any]]) -> str:
 def servos_candidate(path: str | os.PathLike, servos: Mapping[int, Mapping[str, Any]]
                      ) -> tuple[str, Config]:
     """The edited file text and the config it loads to; ConfigError (the loader's lines)."""
-    p = Path(path)
-    source = str(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ConfigError([f"{source}: cannot read: {exc.strerror or exc}"]) from None
-    try:
-        new_text = edit_servos_text(text, servos)
-        data = yaml.load(new_text, Loader=_UniqueKeyLoader)
-    except (ServoEditError, yaml.YAMLError) as exc:
-        raise ConfigError([f"{source}: cannot edit the servos in this file ({exc}); edit "
-                           f"the servos section by hand"]) from None
-    return new_text, parse_config(data, source, p.resolve().parent)
+    return edited_candidate(path, lambda text: edit_servos_text(text, servos), ServoEditError,
+                            "the servos in this file", "edit the servos section by hand")
 
 
 def save_servos(path: str | os.PathLike, servos: Mapping[int, Mapping[str, Any]]) -> Config:
