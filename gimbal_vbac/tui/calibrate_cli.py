@@ -4,10 +4,10 @@ Textual is imported only when the command runs)."""
 from __future__ import annotations
 
 import argparse
-import sys
 
-from ..config import DEFAULT_CONFIG, ConfigError, load_config
-from ..errors import EXIT_OK, EXIT_USAGE
+from ..cliargs import load_config_or_exit
+from ..config import DEFAULT_CONFIG
+from ..errors import EXIT_OK
 
 __all__ = ["add_cli"]
 
@@ -27,12 +27,7 @@ def add_cli(sub) -> None:
 
 
 def _cmd(args: argparse.Namespace) -> int:
-    try:
-        cfg = load_config(args.config)
-    except ConfigError as exc:
-        for line in exc.errors:
-            print(line, file=sys.stderr)
-        return EXIT_USAGE
+    cfg = load_config_or_exit(args.config)          # a bad file: its lines, exit 2
     from .calibrate_servos import CalibrateServosApp, ServoBench
     CalibrateServosApp(ServoBench(cfg), args.config).run()
     return EXIT_OK
