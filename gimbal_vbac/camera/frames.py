@@ -7,6 +7,8 @@ were overwritten before anyone read them are counted as dropped, never queued.
 
 from __future__ import annotations
 
+import asyncio
+import concurrent.futures
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
@@ -73,3 +75,13 @@ class FrameSource(Protocol):
 
 class SourceError(RuntimeError):
     """A frame source cannot be opened or has failed for good (one-line message)."""
+
+
+async def read_frame(source, timeout_s: float,
+                     executor: concurrent.futures.Executor) -> Frame | None:
+    """The next frame from the event loop: a source with ``aread`` (the virtual-time
+    simulator) is awaited, any other's blocking ``read`` runs in ``executor`` (the grab
+    thread's hand-off must not block the loop). SourceError passes through."""
+    if hasattr(source, "aread"):
+        return await source.aread(timeout_s)
+    return await asyncio.get_running_loop().run_in_executor(executor, source.read, timeout_s)

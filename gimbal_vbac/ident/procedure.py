@@ -31,7 +31,7 @@ from typing import Any, Callable, Optional
 
 import numpy as np
 
-from ..camera.frames import SourceError
+from ..camera.frames import SourceError, read_frame
 from ..camera.model import CameraModel
 from ..clock import Clock
 from ..config import Config
@@ -235,11 +235,7 @@ class Identifier:
         """The next frame (None on a timeout); the link's statuses fed to the clock sync."""
         timeout = 10.0 / self.cfg.camera.fps
         try:
-            if hasattr(self.source, "aread"):
-                frame = await self.source.aread(timeout)
-            else:
-                frame = await asyncio.get_running_loop().run_in_executor(
-                    self._executor, self.source.read, timeout)
+            frame = await read_frame(self.source, timeout, self._executor)
         except SourceError as exc:
             raise IdentifyError(f"camera: {exc}") from None
         self._feed_sync()

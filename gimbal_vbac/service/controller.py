@@ -46,7 +46,7 @@ from ..link.clocksync import FirmwareClockSync
 from ..config import Config, replace_in
 from ..control.core import ControlCore, rotation_error_deg
 from ..control.output import ControlOutput
-from ..camera.frames import Frame, SourceError
+from ..camera.frames import Frame, SourceError, read_frame
 from ..link import protocol as P
 from ..link.ports import LinkError
 from ..link.serial_link import SerialLink
@@ -331,11 +331,7 @@ class Controller:
     async def _next_frame(self) -> Optional[Frame]:
         timeout = min(READ_SLICE_S, CAMERA_TIMEOUT_FRAMES / self.cfg.camera.fps)
         try:
-            if hasattr(self.source, "aread"):
-                frame = await self.source.aread(timeout)
-            else:
-                frame = await asyncio.get_running_loop().run_in_executor(
-                    self._executor, self.source.read, timeout)
+            frame = await read_frame(self.source, timeout, self._executor)
         except SourceError as exc:
             self._camera_lost(str(exc))
             self._tick_idle()
