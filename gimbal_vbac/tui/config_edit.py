@@ -63,14 +63,14 @@ def yaml_scalar(value: Any) -> str:
     return json.dumps(str(value))
 
 
-def _find(mapping: yaml.MappingNode, key: str):
+def find_key(mapping: yaml.MappingNode, key: str):
     for k, v in mapping.value:
         if isinstance(k, yaml.ScalarNode) and k.value == key:
             return k, v
     return None
 
 
-def _line_end(text: str, index: int) -> int:
+def line_end(text: str, index: int) -> int:
     n = text.find("\n", index)
     return len(text) if n < 0 else n
 
@@ -109,7 +109,7 @@ def edit_section_text(text: str, section: tuple[str, ...], values: Mapping[str, 
 
     node = doc
     for depth, key in enumerate(section):
-        found = _find(node, key)
+        found = find_key(node, key)
         if found is None:
             inner = _nested_flow(section[depth + 1:], flow)
             if node is doc:
@@ -128,12 +128,12 @@ def edit_section_text(text: str, section: tuple[str, ...], values: Mapping[str, 
                 edits.append((at, at, f"{key}: {inner}\n{' ' * first_key.start_mark.column}"))
             else:
                 raise GainEditError(f"'{'.'.join(section[:depth])}' is empty")
-            return _apply(text, edits)
+            return apply_edits(text, edits)
         node = found[1]
         if not isinstance(node, yaml.MappingNode):
             raise GainEditError(f"'{'.'.join(section[:depth + 1])}' is not a mapping")
     for key, vtext in vtexts.items():
-        found = _find(node, key)
+        found = find_key(node, key)
         if found is not None:
             v = found[1]
             plain = isinstance(v, yaml.ScalarNode) and v.style in (None, "'", '"')
@@ -147,15 +147,15 @@ def edit_section_text(text: str, section: tuple[str, ...], values: Mapping[str, 
             node.value.append((yaml.ScalarNode("tag:yaml.org,2002:str", key), None))
         elif node.value:
             last_value = node.value[-1][1]
-            at = _line_end(text, last_value.end_mark.index)
+            at = line_end(text, last_value.end_mark.index)
             col = node.value[0][0].start_mark.column
             edits.append((at, at, f"\n{' ' * col}{key}: {vtext}"))
         else:
             raise GainEditError(f"'{dotted}' is empty")
-    return _apply(text, edits)
+    return apply_edits(text, edits)
 
 
-def _apply(text: str, edits: list[tuple[int, int, str]]) -> str:
+def apply_edits(text: str, edits: list[tuple[int, int, str]]) -> str:
     out = text
     # From the end backwards, so earlier spans keep their offsets; inserts at one point keep
     # their order (the later one is applied first and ends up after the earlier one).

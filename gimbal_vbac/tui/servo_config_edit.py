@@ -18,7 +18,7 @@ import yaml
 
 from ..config import Config, ServoConfig, _UniqueKeyLoader
 from ..fileio import atomic_write
-from .config_edit import edited_candidate, yaml_scalar
+from .config_edit import apply_edits, edited_candidate, find_key, line_end, yaml_scalar
 
 __all__ = ["ServoEditError", "edit_servos_text", "servos_candidate", "save_servos"]
 
@@ -27,13 +27,6 @@ SERVO_KEYS = tuple(f.name for f in dataclasses.fields(ServoConfig))
 
 class ServoEditError(Exception):
     """The file's layout is one this editor cannot change safely; edit it by hand."""
-
-
-def _find(mapping: yaml.MappingNode, key: str):
-    for k, v in mapping.value:
-        if isinstance(k, yaml.ScalarNode) and k.value == key:
-            return v
-    return None
 
 
 def _default_servo_entry(i: int, values: Mapping[str, Any]) -> str:
@@ -52,7 +45,7 @@ def edit_servos_text(text: str, servos: Mapping[int, Mapping[str, Any]]) -> str:
     doc = yaml.compose(text, Loader=_UniqueKeyLoader)
     if doc is None or not isinstance(doc, yaml.MappingNode):
         raise ServoEditError("the top level is not a mapping")
-    node = _find(doc, "servos")
+    node = (find_key(doc, "servos") or (None, None))[1]
     if node is None:
         lines = ["servos:"] + [f"  - {_default_servo_entry(i, servos.get(i, {}))}"
                                for i in range(3)]
@@ -67,7 +60,7 @@ def edit_servos_text(text: str, servos: Mapping[int, Mapping[str, Any]]) -> str:
             raise ServoEditError(f"'servos[{i}]' is not a mapping")
         for key, value in values.items():
             vtext = yaml_scalar(value)
-            v = _find(item, key)
+            v = (find_key(item, key) or (None, None))[1]
             if v is not None:
                 if not isinstance(v, yaml.ScalarNode) or v.style not in (None, "'", '"'):
                     raise ServoEditError(f"'servos[{i}].{key}' is not a plain value")
@@ -79,19 +72,12 @@ def edit_servos_text(text: str, servos: Mapping[int, Mapping[str, Any]]) -> str:
                 edits.append((end, end, f"{', ' if item.value else ''}{key}: {vtext}"))
                 item.value.append((yaml.ScalarNode("tag:yaml.org,2002:str", key), None))
             elif item.value:
-                last = item.value[-1][1]
-                at = text.find("\n", last.end_mark.index)
-                at = len(text) if at < 0 else at
+                at = line_end(text, item.value[-1][1].end_mark.index)
                 col = item.value[0][0].start_mark.column
                 edits.append((at, at, f"\n{' ' * col}{key}: {vtext}"))
             else:
                 raise ServoEditError(f"'servos[{i}]' is empty")
-    out = text
-    order = sorted(range(len(edits)), key=lambda k: (edits[k][0], edits[k][1], k), reverse=True)
-    for k in order:
-        start, end, repl = edits[k]
-        out = out[:start] + repl + out[end:]
-    return out
+    return apply_edits(text, edits)
 
 
 def servos_candidate(path: str | os.PathLike, servos: Mapping[int, Mapping[str, Any]]
