@@ -440,13 +440,6 @@ def ee_jacobian_rows(q1: float, q2: float, q3: float, L: float) -> list:
             [c2, 0.0, 1.0]]
 
 
-def ee_jacobian_floats(q1: float, q2: float, q3: float, L: float) -> np.ndarray:
-    """_ee_jacobian_into for one configuration given as floats (the control loop's case):
-    math.sin/cos and one array build instead of ~20 numpy calls. Same entries (a test
-    checks them against ee_jacobian)."""
-    return np.array(ee_jacobian_rows(q1, q2, q3, L))
-
-
 def rotation_singularity_measure(q) -> np.ndarray | float:
     """det of the rotational block of eJe: -sin(q2). Zero at gimbal lock (axes 1 and 3
     aligned, q2 = 0 or pi); magnitude 1 at the home pose. q: (..., 3) rad."""

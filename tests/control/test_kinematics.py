@@ -7,7 +7,7 @@ import pytest
 
 from gimbal_vbac.control.kinematics import (
     DH_ALPHA_RAD,
-    ee_jacobian_floats,
+    ee_jacobian_rows,
     Q_HOME_RAD,
     base_to_ee_rotation,
     dh_transform,
@@ -249,7 +249,7 @@ def test_ee_jacobian_of_one_configuration_equals_the_batch_form():
     rng = np.random.default_rng(11)
     for q in _random_q(rng, 200):
         for L in (0.0, 0.03):
-            np.testing.assert_allclose(ee_jacobian_floats(*q.tolist(), L), ee_jacobian(q, L),
+            np.testing.assert_allclose(np.array(ee_jacobian_rows(*q.tolist(), L)), ee_jacobian(q, L),
                                        rtol=0, atol=1e-15)
 
 
