@@ -23,6 +23,11 @@ class TimingModel:
     natural_hz: Optional[float] = None
     damping: float = 0.75
 
+    @classmethod
+    def of(cls, ff) -> "TimingModel":
+        """The model a control.feedforward section (FeedForwardConfig) states."""
+        return cls(ff.camera_latency_s, ff.servo_lag_s, ff.servo_natural_hz, ff.servo_damping)
+
     def apply(self, core) -> None:
         core.camera_latency_s = self.latency_s
         core.servo.lag_s = self.lag_s

@@ -112,8 +112,7 @@ class FeedforwardLaw:
         self.estimate_timing = ff.estimate_timing
         self.guard_enabled = ff.guard
         self.estimator = LoopEstimator(ff.camera_latency_s, ff.servo_lag_s)
-        self.config_model = TimingModel(ff.camera_latency_s, ff.servo_lag_s, ff.servo_natural_hz,
-                                        ff.servo_damping)
+        self.config_model = TimingModel.of(ff)
         self.guard = TrialGuard(self.START_LEVEL if ff.guard else self.FULL, self.config_model)
         self.guard_events: list[tuple[float, str, str, str]] = []   # (t, from, to, why)
         self.guard_event_count = 0
@@ -135,8 +134,7 @@ class FeedforwardLaw:
         self.correction_gain = ff.correction_gain
         self.estimate_timing = ff.estimate_timing
         was_enabled, self.guard_enabled = self.guard_enabled, ff.guard
-        model = TimingModel(ff.camera_latency_s, ff.servo_lag_s, ff.servo_natural_hz,
-                            ff.servo_damping)
+        model = TimingModel.of(ff)
         if model == self.config_model and ff.guard == was_enabled:
             return        # gains or the filter only: the guard's arm and its history stay
         self.config_model = model
