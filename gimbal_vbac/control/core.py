@@ -100,6 +100,15 @@ class ControlCore:
         if hook is not None:
             hook(self, t_now_s)
 
+    def set_timing_model(self, model) -> None:
+        """The loop's timing as measured (a :class:`~gimbal_vbac.control.guard.TimingModel`,
+        per servo from a plant file): the servo estimate runs it, and the law, when it models
+        the loop."""
+        model.apply(self)
+        hook = getattr(self.law_impl, "set_timing_model", None)
+        if hook is not None:
+            hook(model)
+
     def loop_estimate(self):
         """The law's online estimate of the loop timing, as ``(LoopEstimate, converged)``
         (control/loop_estimate.py), or None for a law that does not estimate it."""

@@ -312,7 +312,7 @@ def fit_polynomial(t_s: Sequence[float], rows: Sequence[Sequence[float]], t0_s: 
 
 def predict_setpoint(q_prev: Sequence[float], rate_prev: Sequence[float],
                      value: Sequence[float], rate: Sequence[float], accel: Sequence[float],
-                     horizon_s: float, dt_s: float, beta: float, vmax: Sequence[float],
+                     horizon_s, dt_s: float, beta: float, vmax: Sequence[float],
                      ticks: Sequence[float], accel_factor: float, rate_factor: float,
                      plan_offset: Optional[Sequence[float]] = None,
                      plan_rate: Optional[Sequence[float]] = None,
@@ -320,7 +320,8 @@ def predict_setpoint(q_prev: Sequence[float], rate_prev: Sequence[float],
     """The setpoint and its extrapolation rate per joint (lists of floats).
 
     Feed-forward: the previous setpoint carried on at its rate; feedback: the gap to the
-    predicted q* (value + rate h + accel h^2 / 2 at h = horizon_s), closed by the factor
+    predicted q* (value + rate h + accel h^2 / 2 at h = horizon_s: one horizon (s), or one per
+    joint, a sequence of 3: each servo's own response and delay), closed by the factor
     ``beta`` per frame. q* already holds the measured error, so a bias in the servo estimate
     cancels. A mode adds its plan: ``plan_offset`` (where the plan goes over the horizon,
     rad) and ``plan_rate`` (its joint rate then, rad/s); ``max_step`` (rad) bounds the
@@ -328,9 +329,10 @@ def predict_setpoint(q_prev: Sequence[float], rate_prev: Sequence[float],
     numpy call (1-3 us) costs more than its arithmetic, and as array code this tail was ~25
     of them a frame.
     """
-    h = horizon_s
+    hs = (horizon_s, horizon_s, horizon_s) if isinstance(horizon_s, (int, float)) else horizon_s
     targets, rates = [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
     for j in range(3):
+        h = hs[j]
         acc = accel_factor * accel[j]
         q_star_pred = value[j] + rate[j] * h + 0.5 * acc * (h * h)
         v = vmax[j]

@@ -12,26 +12,47 @@ import math
 from dataclasses import dataclass
 from typing import Optional
 
+from .servo_estimate import JointResponse
+
 
 @dataclass(frozen=True)
 class TimingModel:
     """What the law assumes of the loop's timing: the camera latency (s) and the servo
-    response (first-order ``lag_s``, or second-order ``natural_hz`` / ``damping``)."""
+    response (first-order ``lag_s``, or second-order ``natural_hz`` / ``damping``), the same
+    for the three servos; or, ``joints`` given (three
+    :class:`~gimbal_vbac.control.servo_estimate.JointResponse`: a plant file's per-servo fits,
+    the online estimate), one response and one own delay per servo, ``lag_s`` and
+    ``natural_hz`` then their means (for the comparisons and the log)."""
 
     latency_s: float
     lag_s: float
     natural_hz: Optional[float] = None
     damping: float = 0.75
+    joints: Optional[tuple] = None
 
     @classmethod
     def of(cls, ff) -> "TimingModel":
         """The model a control.feedforward section (FeedForwardConfig) states."""
         return cls(ff.camera_latency_s, ff.servo_lag_s, ff.servo_natural_hz, ff.servo_damping)
 
+    @classmethod
+    def per_joint(cls, latency_s: float, joints) -> "TimingModel":
+        """One response per servo (three JointResponse); the scalar fields their means."""
+        joints = tuple(joints)
+        lag = sum(j.equivalent_lag_s for j in joints) / 3.0
+        fn = [j.natural_hz for j in joints if j.natural_hz]
+        return cls(float(latency_s), lag, sum(fn) / len(fn) if fn else None,
+                   sum(j.damping for j in joints) / 3.0, joints)
+
+    def responses(self) -> tuple:
+        """The three JointResponse the servo model runs."""
+        if self.joints is not None:
+            return self.joints
+        return (JointResponse(self.lag_s, self.natural_hz, self.damping),) * 3
+
     def apply(self, core) -> None:
         core.camera_latency_s = self.latency_s
-        core.servo.lag_s = self.lag_s
-        core.servo.set_response(self.natural_hz, self.damping)
+        core.servo.set_joints(self.responses())
 
     def differs(self, other: "TimingModel", rel: float) -> bool:
         return (abs(self.latency_s / other.latency_s - 1) > rel
@@ -39,9 +60,13 @@ class TimingModel:
                 or (self.natural_hz is None) != (other.natural_hz is None))
 
     def describe(self) -> str:
-        resp = f"lag {self.lag_s * 1e3:.0f} ms" if self.natural_hz is None else \
-            f"{self.natural_hz:.1f} Hz"
-        return f"{self.latency_s * 1e3:.0f} ms/{resp}"
+        def resp(j) -> str:
+            return f"lag {j.lag_s * 1e3:.0f} ms" if j.natural_hz is None else \
+                f"{j.natural_hz:.1f} Hz"
+        if self.joints is None:
+            return f"{self.latency_s * 1e3:.0f} ms/{resp(self)}"
+        return f"{self.latency_s * 1e3:.0f} ms/" + ", ".join(
+            f"{resp(j)} {j.delay_s * 1e3:+.0f} ms" for j in self.joints)
 
 
 @dataclass(frozen=True)

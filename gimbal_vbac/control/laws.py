@@ -152,6 +152,18 @@ class FeedforwardLaw:
             self.guard.diverged = diverged
         self._apply_pending = True
 
+    def set_timing_model(self, model: TimingModel) -> None:
+        """Run ``model`` as the law's model of the loop (a plant file's per-servo fits, from
+        the controller): the guard starts afresh with it at START_LEVEL, the estimator starts
+        from it, joint by joint."""
+        self.config_model = model
+        est = self.estimator
+        est.delays_s = [model.latency_s + j.delay_s for j in model.responses()]
+        est.lags_s = [j.equivalent_lag_s for j in model.responses()]
+        est.orders = [j.natural_hz is not None for j in model.responses()]
+        self.guard = TrialGuard(self.START_LEVEL if self.guard_enabled else self.FULL, model)
+        self._apply_pending = True
+
     def reset(self, q_cmd_rad: np.ndarray) -> None:
         self.disturbance.reset(q_cmd_rad)     # q*, its rate q_dot* (rad/s) and acceleration
         self._t_last: float | None = None
@@ -204,14 +216,19 @@ class FeedforwardLaw:
         # pipeline latency) -> actuation (transport and half a servo period), led by the
         # servo lag (a first-order lag follows r(t + lag) at r(t)). The firmware then
         # extrapolates the setpoint with the predicted rate until the next one arrives.
-        horizon = horizon_factor * ((t_now_s - t_exp) + self.actuation_delay_s
-                                    + core.servo.equivalent_lag_s) \
-            if self.latency_compensation else 0.0
+        # Per joint: each servo's own response and delay (servo_estimate.JointResponse).
+        if self.latency_compensation:
+            base = (t_now_s - t_exp) + self.actuation_delay_s
+            lags, delays = core.servo.equivalent_lags_s, core.servo.joint_delays_s
+            horizon = [horizon_factor * (base + lags[j] + delays[j]) for j in range(3)]
+        else:
+            horizon = [0.0, 0.0, 0.0]
         q_cmd = core.q_cmd.tolist()
         targets, rates = self._targets(core, horizon, dt_s, accel_factor, rate_factor, q_cmd)
         q_dot = [(targets[j] - q_cmd[j]) / dt_s for j in range(3)]
         q_new, at_limit = core.integrate_floats(q_dot, dt_s, q_cmd)
-        return core.commit_floats(q_new, q_dot, rates, at_limit, lam, error_norm, horizon)
+        return core.commit_floats(q_new, q_dot, rates, at_limit, lam, error_norm,
+                                  (horizon[0] + horizon[1] + horizon[2]) / 3.0)
 
     # ------------------------------------------------------------------ robustness
 
@@ -237,7 +254,7 @@ class FeedforwardLaw:
         est = self.estimator
         if not self.TRY_ESTIMATED_TIMING or not self.estimate_timing or est.updates == 0:
             return None
-        return TimingModel(est.latency_s, est.lag_s, est.natural_hz, est.DAMPING)
+        return TimingModel.per_joint(est.latency_s, est.joints())
 
     # The full level extrapolates with the acceleration over the whole horizon: measured on
     # the plant box (docs/control.md, "Robustness") it diverges on resonant servos and far
@@ -250,7 +267,9 @@ class FeedforwardLaw:
         est = self.estimator
         if not self.estimate_timing:
             return True
-        if not est.converged or est.natural_hz is not None:
+        if not est.converged:
+            return False
+        if est.natural_hz is not None:
             return False
         cfg = self.config_model
         return all(1.0 / self.FULL_BAND <= a / b <= self.FULL_BAND
@@ -268,13 +287,16 @@ class FeedforwardLaw:
             # first frames of a trial without a rate estimate, a transient that is no fault of
             # the arm being judged. (Nor does a level change touch the fit: q* is measured.)
             arm.model.apply(core)
+        self._event(t, before, arm, why)
+
+    def _event(self, t: float, before, arm, why: str) -> None:
         self.guard_event_count += 1
         self.guard_events.append((t, before.describe(self.LEVELS), arm.describe(self.LEVELS), why))
         del self.guard_events[:-self.MAX_EVENTS]
         log.info("feed-forward guard: %s -> %s (%s)", before.describe(self.LEVELS),
                  arm.describe(self.LEVELS), why)
 
-    def _targets(self, core, horizon: float, dt_s: float, accel_factor: float,
+    def _targets(self, core, horizon, dt_s: float, accel_factor: float,
                  rate_factor: float, q_cmd: Optional[list] = None) -> tuple[list, list]:
         """The setpoint and its extrapolation rate per joint
         (:func:`~gimbal_vbac.control.disturbance.predict_setpoint`): the previous setpoint

@@ -14,7 +14,12 @@ observations for a grid of candidate (latency, lag) pairs at once (vectorised: t
 firmware's sample-and-hold targets are the same for every candidate; each lag propagates
 them by one matrix product), scores each candidate by that residual, and moves the estimate
 towards the best when the best stands out (else the motion does not tell, and the estimate
-stays). Angles in rad, times in s on the controller clock.
+stays). Per joint: the three servos of one gimbal differ (the plant box draws each on its
+own), so each joint has its own delay (the camera latency plus its servo's dead time: images
+cannot tell them apart) and response, chosen on that joint's residual (a joint's q* depends on
+that joint's model only). The candidates are a net around each joint's estimate and a fixed
+net over the whole box (a net of factors alone settled in local minima: a 60 ms plant read as
+46 ms from the shipped 22 ms). Angles in rad, times in s on the controller clock.
 """
 
 from __future__ import annotations
@@ -25,6 +30,8 @@ from dataclasses import dataclass
 from typing import Optional
 
 import numpy as np
+
+from .servo_estimate import JointResponse
 
 __all__ = ["LoopEstimator", "LoopEstimate", "RESIDUAL_FIR"]
 
@@ -57,14 +64,19 @@ class LoopEstimate:
 class LoopEstimator:
     """Camera latency and servo lag from the tracking residual; see the module docstring.
 
-    latency0_s, lag0_s: the config's model (the starting estimate). latency_range_s,
-    lag_range_s: where the candidates may lie. window_s: history replayed per update.
+    latency0_s, lag0_s: the config's model (the starting estimate, every joint). latency_range_s,
+    lag_range_s: where the candidates may lie. window_s: history replayed per update. Per joint
+    j: ``delays_s[j]`` (camera latency plus the servo's dead time), ``lags_s[j]`` (equivalent
+    lag), ``orders[j]`` (second order); ``latency_s``, ``lag_s`` are the means (setting one
+    sets every joint), ``second_order`` the family most joints have.
     """
 
-    # Candidates: the estimate times these factors (a net as wide as the plant box, from half
-    # to three times the estimate, finer near it; the estimate itself is on it).
-    LATENCY_FACTORS = (0.5, 0.7, 0.85, 1.0, 1.2, 1.45, 2.0, 3.0)
-    LAG_FACTORS = (0.5, 0.75, 1.0, 1.3, 1.7, 2.2)
+    # Candidates: a fixed net over the plant box (docs/simulator.md: latency 0.5-3 frames plus
+    # dead time, servo lags 10-50 ms), steps of ~15 % in latency (the score's valley is
+    # narrow there: 10 % off doubles it) and ~47 % in lag, and each joint's estimate; then
+    # around each joint's best, FINE_FACTORS of both.
+    BOX_LATENCIES_S = tuple(np.geomspace(0.008, 0.12, 20).round(5).tolist())
+    BOX_LAGS_S = tuple(np.geomspace(0.008, 0.08, 6).round(5).tolist())
     FINE_FACTORS = (0.9, 0.95, 1.0, 1.05, 1.1)
     MIN_IMPROVEMENT = 0.08       # a candidate must beat the estimate by 8 % to move it
     # commands kept beyond the window while no frames are observed (a mode driving), s: more
@@ -78,8 +90,9 @@ class LoopEstimator:
                  latency_range_s: tuple[float, float] = (0.0, 0.15),
                  lag_range_s: tuple[float, float] = (0.002, 0.1), window_s: float = 2.0,
                  extrapolation_cap_s: float = 0.060):
-        self.latency_s = float(latency0_s)
-        self.lag_s = float(lag0_s)
+        self.delays_s = [float(latency0_s)] * 3
+        self.lags_s = [float(lag0_s)] * 3
+        self.orders = [False] * 3
         self.latency_range_s = latency_range_s
         self.lag_range_s = lag_range_s
         self.window_s = float(window_s)
@@ -90,9 +103,46 @@ class LoopEstimator:
         self.contrast = 0.0
         self.updates = 0
         self.evaluations = 0
-        self.converged = False      # the last evaluation found the estimate itself best
-        self.second_order = False   # the response family of the estimate
-        self._pending: Optional[tuple[float, float, bool]] = None   # a move proposed once
+        self.converged = False      # the last evaluation found every joint's estimate best
+        # a move proposed once, per joint: (delay, lag, second order)
+        self._pending: list[Optional[tuple[float, float, bool]]] = [None] * 3
+
+    # the means and the majority family (telemetry, the guard's band, the config's setters)
+
+    @property
+    def latency_s(self) -> float:
+        return _mean(self.delays_s)
+
+    @latency_s.setter
+    def latency_s(self, value: float) -> None:
+        self.delays_s = [float(value)] * 3
+
+    @property
+    def lag_s(self) -> float:
+        return _mean(self.lags_s)
+
+    @lag_s.setter
+    def lag_s(self, value: float) -> None:
+        self.lags_s = [float(value)] * 3
+
+    @property
+    def second_order(self) -> bool:
+        return sum(self.orders) >= 2
+
+    @second_order.setter
+    def second_order(self, value: bool) -> None:
+        self.orders = [bool(value)] * 3
+
+    def joint_natural_hz(self, j: int) -> Optional[float]:
+        """Joint j's natural frequency (None: first order)."""
+        return 2.0 * self.DAMPING / self.lags_s[j] / (2.0 * math.pi) if self.orders[j] else None
+
+    def joints(self) -> tuple:
+        """The estimate as the servo model takes it: three JointResponse, each joint's delay
+        relative to the mean (``latency_s``)."""
+        mean = self.latency_s
+        return tuple(JointResponse(self.lags_s[j], self.joint_natural_hz(j), self.DAMPING,
+                                   self.delays_s[j] - mean) for j in range(3))
 
     # ------------------------------------------------------------------ data
 
@@ -101,7 +151,7 @@ class LoopEstimator:
         the estimate and whether it was confirmed are kept (the plant has not changed)."""
         self._obs.clear()
         self._cmds.clear()
-        self._pending = None
+        self._pending = [None] * 3
 
     # The history holds each vector as a copy (an array given) or as given (a tuple of
     # floats, immutable: the hold law's per-frame calls, which saves a numpy call each);
@@ -138,63 +188,91 @@ class LoopEstimator:
     # ------------------------------------------------------------------ evaluation
 
     def update(self, grid: Optional[tuple[float, float]], lead_s: float = 0.001) -> bool:
-        """Score the candidates on the history and move the estimate; True when it moved.
-        ``grid``: (host time of a firmware period start, period) from the clock sync (None:
-        not synchronised yet -- nothing to evaluate against); ``lead_s``: the firmware
+        """Score the candidates on the history and move each joint's estimate; True when one
+        moved. ``grid``: (host time of a firmware period start, period) from the clock sync
+        (None: not synchronised yet -- nothing to evaluate against); ``lead_s``: the firmware
         computes a period's pulse this long before the period starts."""
         if grid is None or len(self._obs) < 30 or len(self._cmds) < 10:
             return False
-        lat = np.unique(np.clip(self.latency_s * np.array(self.LATENCY_FACTORS),
+        # the box nets and each joint's estimate (so that it is scored), then finer passes
+        lat = np.unique(np.clip(np.concatenate([self.BOX_LATENCIES_S, self.delays_s]),
                                 *self.latency_range_s))
-        lag = np.unique(np.clip(self.lag_s * np.array(self.LAG_FACTORS), *self.lag_range_s))
-        scores = self.scores(grid, lat, lag, lead_s)
+        lag = np.unique(np.clip(np.concatenate([self.BOX_LAGS_S, self.lags_s]),
+                                *self.lag_range_s))
+        scores = self.joint_scores(grid, lat, lag, lead_s)           # (J, K, 2, 3)
         if scores is None:
             return False
         self.evaluations += 1
-        # the current estimate is on the coarse net (factors of 1)
-        cur = float(scores[int(np.argmin(np.abs(lat - self.latency_s))),
-                           int(np.argmin(np.abs(lag - self.lag_s))), int(self.second_order)])
-        j, k, f = np.unravel_index(int(np.argmin(scores)), scores.shape)
-        best = float(scores[j, k, f])
-        # a finer pass around the best (the coarse net's steps are 15-30 %)
-        fine_lat = np.unique(np.clip(lat[j] * np.array(self.FINE_FACTORS), *self.latency_range_s))
-        fine_lag = np.unique(np.clip(lag[k] * np.array(self.FINE_FACTORS), *self.lag_range_s))
-        fine = self.scores(grid, fine_lat, fine_lag, lead_s)
-        if fine is not None:
-            fj, fk = np.unravel_index(int(np.argmin(fine[:, :, f])), fine.shape[:2])
-            if fine[fj, fk, f] < best:
-                best = float(fine[fj, fk, f])
-                lat, lag, j, k = fine_lat, fine_lag, fj, fk
-        self.score = cur
-        self.contrast = (cur - best) / best if best > 0 else 0.0
-        if self.contrast <= self.MIN_IMPROVEMENT:
-            self.converged = True           # nothing on the grid explains the motion better
-            self._pending = None
-            return False
-        self.converged = False
-        proposal = (float(lat[j]), float(lag[k]), bool(f))
-        # a move must be proposed twice running (within the fine net's steps): one window of
-        # weak excitation can favour a wrong candidate by chance
-        prev, self._pending = self._pending, proposal
-        if prev is None or prev[2] != proposal[2] or \
-                abs(prev[0] / proposal[0] - 1) > 0.11 or abs(prev[1] / proposal[1] - 1) > 0.11:
-            return False
-        self._pending = None
-        self.latency_s += self.ADOPT * (proposal[0] - self.latency_s)
-        self.lag_s += self.ADOPT * (proposal[1] - self.lag_s)
-        self.second_order = proposal[2]
-        self.updates += 1
-        return True
+        moved = False
+        curs, bests = [], []
+        for j in range(3):
+            s_j = scores[..., j]
+            # the current estimate is on the net (its factors of 1)
+            cur = float(s_j[int(np.argmin(np.abs(lat - self.delays_s[j]))),
+                            int(np.argmin(np.abs(lag - self.lags_s[j]))), int(self.orders[j])])
+            jj, kk, f = np.unravel_index(int(np.argmin(s_j)), s_j.shape)
+            best, lat_j, lag_j = float(s_j[jj, kk, f]), float(lat[jj]), float(lag[kk])
+            # a finer pass around the best (the box nets' steps are 15-47 %)
+            for factors in (self.FINE_FACTORS,):
+                fine_lat = np.unique(np.clip(lat_j * np.array(factors), *self.latency_range_s))
+                fine_lag = np.unique(np.clip(lag_j * np.array(factors), *self.lag_range_s))
+                fine = self.joint_scores(grid, fine_lat, fine_lag, lead_s, joint=j)
+                if fine is None:
+                    break
+                fine_j = fine[:, :, f]
+                fj, fk = np.unravel_index(int(np.argmin(fine_j)), fine_j.shape)
+                if fine_j[fj, fk] < best:
+                    best, lat_j, lag_j = float(fine_j[fj, fk]), float(fine_lat[fj]), \
+                        float(fine_lag[fk])
+            curs.append(cur)
+            bests.append(best)
+            contrast = (cur - best) / best if best > 0 else 0.0
+            if contrast <= self.MIN_IMPROVEMENT:
+                self._pending[j] = None         # nothing explains this joint better
+                continue
+            proposal = (lat_j, lag_j, bool(f))
+            # a move must be proposed twice running (within the fine net's steps): one window
+            # of weak excitation can favour a wrong candidate by chance
+            prev, self._pending[j] = self._pending[j], proposal
+            if prev is None or prev[2] != proposal[2] or \
+                    abs(prev[0] / proposal[0] - 1) > 0.11 or abs(prev[1] / proposal[1] - 1) > 0.11:
+                continue
+            self._pending[j] = None
+            self.delays_s[j] += self.ADOPT * (proposal[0] - self.delays_s[j])
+            self.lags_s[j] += self.ADOPT * (proposal[1] - self.lags_s[j])
+            self.orders[j] = proposal[2]
+            moved = True
+        # converged: the three joints' estimates together explain the motion as well as the
+        # best candidates (summed, as one joint's residual alone flickers around the threshold)
+        self.score = _mean(curs)
+        best = sum(bests)
+        self.contrast = (sum(curs) - best) / best if best > 0 else 0.0
+        self.converged = self.contrast <= self.MIN_IMPROVEMENT
+        if moved:
+            self.updates += 1
+        return moved
 
     @property
     def natural_hz(self) -> Optional[float]:
-        """The second-order response's natural frequency (None: first-order lag_s)."""
-        return 2.0 * self.DAMPING / self.lag_s / (2.0 * math.pi) if self.second_order else None
+        """The second-order joints' mean natural frequency when most joints are second order
+        (None: first order, ``lag_s``)."""
+        if not self.second_order:
+            return None
+        return _mean([self.joint_natural_hz(j) for j in range(3) if self.orders[j]])
 
     def scores(self, grid: tuple[float, float], latencies_s: np.ndarray, lags_s: np.ndarray,
                lead_s: float = 0.001) -> Optional[np.ndarray]:
-        """Residual RMS (rad) of q* for every candidate: (latency J, equivalent lag K, family
-        2: first-order lag, second-order with DAMPING and the same 2 zeta / wn)."""
+        """Residual RMS (rad) of q* over the three joints for every candidate, the same for
+        each joint: (latency J, equivalent lag K, family 2)."""
+        s = self.joint_scores(grid, latencies_s, lags_s, lead_s)
+        return None if s is None else np.sqrt(np.mean(s * s, axis=3))
+
+    def joint_scores(self, grid: tuple[float, float], latencies_s: np.ndarray,
+                     lags_s: np.ndarray, lead_s: float = 0.001,
+                     joint: Optional[int] = None) -> Optional[np.ndarray]:
+        """Residual RMS (rad) of each joint's q* for every candidate: (latency J, equivalent
+        lag K, family 2: first-order lag, second-order with DAMPING and the same 2 zeta / wn,
+        joint 3); ``joint`` given, that joint's alone (J, K, 2)."""
         t_cap = np.array([o[0] for o in self._obs])
         y = np.array([o[1] for o in self._obs])                      # (N, 3)
         t_act = np.array([c[0] for c in self._cmds])
@@ -217,6 +295,9 @@ class LoopEstimator:
             return None
         dt = np.clip(t_p - t_act[idx], 0.0, self.cap_s)
         held = q_c[idx] + r_c[idx] * dt[:, None]                      # (P, 3)
+        if joint is not None:
+            held, y = held[:, joint:joint + 1], y[:, joint:joint + 1]  # (P, 1), (N, 1)
+        dim = held.shape[1]
         # candidates: first-order lags, then second-order responses of the same lags
         wn = 2.0 * self.DAMPING / lags_s
         n_lag = len(lags_s)
@@ -224,15 +305,15 @@ class LoopEstimator:
         P = len(t_p)
         f00, f01, f10, f11 = _steps(lags_s, wn, self.DAMPING, np.array([period]))
         f00, f01, f10, f11 = (a[:, 0, None] for a in (f00, f01, f10, f11))   # (2K, 1)
-        q = np.empty((2 * n_lag, P, 3))
-        v = np.zeros((2 * n_lag, 3))
+        q = np.empty((2 * n_lag, P, dim))
+        v = np.zeros((2 * n_lag, dim))
         q[:, 0] = held[0]
         for i in range(P - 1):
             e = q[:, i] - held[i]
             q[:, i + 1] = held[i] + f00 * e + f01 * v
             v = f10 * e + f11 * v
             if i == 0:
-                v_hist = np.empty((2 * n_lag, P, 3))
+                v_hist = np.empty((2 * n_lag, P, dim))
                 v_hist[:, 0] = 0.0
             v_hist[:, i + 1] = v
         # joints at each candidate exposure time, from the start of its period
@@ -250,8 +331,15 @@ class LoopEstimator:
         q_star = qe - y[None, None]                                   # (2K, J, N, 3)
         win = np.lib.stride_tricks.sliding_window_view(q_star, len(RESIDUAL_FIR), axis=2)
         resid = win @ RESIDUAL_FIR                                    # (2K, J, N-4, 3)
-        rms = np.sqrt(np.mean(resid * resid, axis=(2, 3)))            # (2K, J)
-        return rms.reshape(2, n_lag, -1).transpose(2, 1, 0)           # (J, K, 2)
+        rms = np.sqrt(np.mean(resid * resid, axis=2))                 # (2K, J, dim)
+        out = rms.reshape(2, n_lag, -1, dim).transpose(2, 1, 0, 3)    # (J, K, 2, dim)
+        return out if joint is None else out[..., 0]
+
+
+def _mean(values) -> float:
+    """The mean, exactly the value when all are equal."""
+    first = values[0]
+    return first if all(v == first for v in values) else sum(values) / len(values)
 
 
 def _held(x):

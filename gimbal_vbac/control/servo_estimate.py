@@ -10,10 +10,32 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from dataclasses import dataclass, replace
+from typing import Optional
 
 import numpy as np
 
-__all__ = ["ServoEstimate", "second_order_transition"]
+__all__ = ["ServoEstimate", "JointResponse", "second_order_transition"]
+
+
+@dataclass(frozen=True)
+class JointResponse:
+    """How one servo follows its pulse: first order with ``lag_s`` (``natural_hz`` None), or
+    second order (``natural_hz`` Hz, ``damping``); and ``delay_s``, this joint's own delay
+    beyond the camera latency the law assumes (s; the servo's dead time, or where its measured
+    delay differs from the mean). The three servos of one gimbal differ (the plant box draws
+    each on its own: 6-15 Hz), so the model is per joint."""
+
+    lag_s: float
+    natural_hz: Optional[float] = None
+    damping: float = 0.75
+    delay_s: float = 0.0
+
+    @property
+    def equivalent_lag_s(self) -> float:
+        """The small-signal lag (2 zeta / wn when second-order)."""
+        return 2.0 * self.damping / (2.0 * math.pi * self.natural_hz) if self.natural_hz \
+            else self.lag_s
 
 
 def second_order_transition(wn: float, zeta: float, h: float) -> tuple[float, float, float, float]:
@@ -38,6 +60,21 @@ def second_order_transition(wn: float, zeta: float, h: float) -> tuple[float, fl
     d = l1 - l2
     return ((l1 * e2 - l2 * e1) / d, (e1 - e2) / d, l1 * l2 * (e2 - e1) / d,
             (l1 * e1 - l2 * e2) / d)
+
+
+def _mean3(values) -> float:
+    """The mean, exactly the value when all are equal (sum / n is not, in floating point)."""
+    first = values[0]
+    return first if all(v == first for v in values) else sum(values) / len(values)
+
+
+def _lag_step(x: float, r: float, b: float, h: float, tau: float) -> float:
+    """A first-order lag (time constant tau, s) from x over h seconds, following the ramp
+    r + b t (b 0: a step to r)."""
+    if tau <= 0:
+        return r + b * h
+    a = math.exp(-h / tau)
+    return r + b * (h - tau) + (x - r + b * tau) * a
 
 
 def _floats3(x) -> tuple:
@@ -65,10 +102,9 @@ class ServoEstimate:
                  extrapolation_cap_s: float = 0.060, history_s: float = 1.0,
                  lead_s: float = 0.001, natural_hz: float | None = None, damping: float = 0.75):
         self.delay_s = float(delay_s)
-        self.lag_s = float(lag_s)
-        # a second-order response (natural frequency, damping) instead of the lag, when known
-        # (a plant file from `gimbal-vbac identify`); with the period grid only
-        self.set_response(natural_hz, damping)
+        # per joint (JointResponse): the config states one response for the three servos, a
+        # plant file or the online estimate one each (set_joints)
+        self.set_joints((JointResponse(float(lag_s), natural_hz, float(damping)),) * 3)
         self.cap_s = float(extrapolation_cap_s)
         self.lead_s = float(lead_s)       # the firmware computes a pulse this long before it
         self._history_s = history_s
@@ -85,18 +121,54 @@ class ServoEstimate:
     def clear_period_grid(self) -> None:
         self._grid = None
 
-    def set_response(self, natural_hz: float | None, damping: float = 0.75) -> None:
-        """The servos' response: first-order with ``lag_s`` (natural_hz None), or second-order
-        with this natural frequency (Hz) and damping ratio."""
-        self.natural_hz = None if natural_hz is None else float(natural_hz)
-        self.damping = float(damping)
-        self._wn = 2.0 * math.pi * self.natural_hz if self.natural_hz else 0.0
+    def set_joints(self, joints) -> None:
+        """Each servo's response and own delay: three :class:`JointResponse`."""
+        joints = tuple(joints)
+        if len(joints) != 3:
+            raise ValueError(f"expected 3 joint responses, got {len(joints)}")
+        self.joints = tuple(JointResponse(float(j.lag_s),
+                                          None if j.natural_hz is None else float(j.natural_hz),
+                                          float(j.damping), float(j.delay_s)) for j in joints)
+        self._wn = tuple(2.0 * math.pi * j.natural_hz if j.natural_hz else 0.0
+                         for j in self.joints)
+        self._tau = tuple(j.lag_s for j in self.joints)
+        self._any_second_order = any(self._wn)
+        self.joint_delays_s = tuple(j.delay_s for j in self.joints)
+        self._delayed = any(d != 0.0 for d in self.joint_delays_s)
+        self.equivalent_lags_s = tuple(j.equivalent_lag_s for j in self.joints)
         self._phi_cache: dict[float, tuple] = {}
+
+    def set_response(self, natural_hz: float | None, damping: float = 0.75) -> None:
+        """The same response for the three servos: first-order with ``lag_s`` (natural_hz
+        None), or second-order with this natural frequency (Hz) and damping ratio; the joints'
+        own delays stay."""
+        self.set_joints(replace(j, natural_hz=natural_hz, damping=float(damping))
+                        for j in self.joints)
+
+    @property
+    def lag_s(self) -> float:
+        """The first-order lag (s), the mean over the joints (setting it sets all three)."""
+        return _mean3(self._tau)
+
+    @lag_s.setter
+    def lag_s(self, value: float) -> None:
+        self.set_joints(replace(j, lag_s=float(value)) for j in self.joints)
+
+    @property
+    def natural_hz(self) -> float | None:
+        """The second-order joints' mean natural frequency (Hz); None when all are first order."""
+        f = [j.natural_hz for j in self.joints if j.natural_hz]
+        return _mean3(f) if f else None
+
+    @property
+    def damping(self) -> float:
+        return _mean3([j.damping for j in self.joints])
 
     @property
     def equivalent_lag_s(self) -> float:
-        """The response's small-signal lag (2 zeta / wn when second-order)."""
-        return 2.0 * self.damping / self._wn if self.natural_hz else self.lag_s
+        """The responses' small-signal lag (2 zeta / wn when second-order), mean over the
+        joints."""
+        return _mean3(self.equivalent_lags_s)
 
     @property
     def period_grid(self) -> tuple[float, float] | None:
@@ -168,47 +240,54 @@ class ServoEstimate:
 
     def _propagate_held(self, q: tuple, t: float, t_end: float) -> tuple:
         t0, period = self._grid
-        tau = self.lag_s
         k = math.floor((t - t0) / period + 1e-9)          # period start at or before t
         x0, x1, x2, v0, v1, v2 = q
         while t < t_end:
             t_p = t0 + k * period
             seg_end = min(t_end, t_p + period)
             h0, h1, h2 = self._held_target(t_p)
-            h = seg_end - t
-            if self._wn:
-                # exact step of e'' = -wn^2 e - 2 zeta wn e', e = q - held (zero-order hold)
-                p00, p01, p10, p11 = self._phi(h)
-                e0, e1, e2 = x0 - h0, x1 - h1, x2 - h2
-                x0, x1, x2 = h0 + p00 * e0 + p01 * v0, h1 + p00 * e1 + p01 * v1, \
-                    h2 + p00 * e2 + p01 * v2
-                v0, v1, v2 = p10 * e0 + p11 * v0, p10 * e1 + p11 * v1, p10 * e2 + p11 * v2
-            elif tau > 0:
-                a = math.exp(-h / tau)
-                x0, x1, x2 = h0 + (x0 - h0) * a, h1 + (x1 - h1) * a, h2 + (x2 - h2) * a
-                v0 = v1 = v2 = 0.0
-            else:
-                x0, x1, x2 = h0, h1, h2
-                v0 = v1 = v2 = 0.0
+            # exact step of each joint's response to the held pulse (zero-order hold), e = q -
+            # held: second order e'' = -wn^2 e - 2 zeta wn e', or a first-order lag (its
+            # transition (a, 0, 0, 0): the rate is not a state)
+            (a00, a01, a10, a11), (b00, b01, b10, b11), (c00, c01, c10, c11) = \
+                self._phis(seg_end - t)
+            e0, e1, e2 = x0 - h0, x1 - h1, x2 - h2
+            x0, v0 = h0 + a00 * e0 + a01 * v0, a10 * e0 + a11 * v0
+            x1, v1 = h1 + b00 * e1 + b01 * v1, b10 * e1 + b11 * v1
+            x2, v2 = h2 + c00 * e2 + c01 * v2, c10 * e2 + c11 * v2
             t = seg_end
             k += 1
         return (x0, x1, x2, v0, v1, v2)
 
-    def _phi(self, h: float) -> tuple:
+    def _phis(self, h: float) -> tuple:
+        """The three joints' transitions over h seconds: a first-order joint's exactly, a
+        second-order joint's from a cache (its closed form costs ~1 us; the segments repeat)."""
+        tau0, tau1, tau2 = self._tau
+        if self._any_second_order:
+            so = self._second_order_phis(h)
+        else:
+            so = (None, None, None)
+        return (so[0] or (math.exp(-h / tau0) if tau0 > 0 else 0.0, 0.0, 0.0, 0.0),
+                so[1] or (math.exp(-h / tau1) if tau1 > 0 else 0.0, 0.0, 0.0, 0.0),
+                so[2] or (math.exp(-h / tau2) if tau2 > 0 else 0.0, 0.0, 0.0, 0.0))
+
+    def _second_order_phis(self, h: float) -> tuple:
         key = round(h, 7)
-        phi = self._phi_cache.get(key)
-        if phi is None:
+        phis = self._phi_cache.get(key)
+        if phis is None:
             if len(self._phi_cache) > 64:
                 self._phi_cache.clear()
-            phi = self._phi_cache[key] = second_order_transition(self._wn, self.damping, h)
-        return phi
+            phis = self._phi_cache[key] = tuple(
+                second_order_transition(wn, j.damping, h) if wn else None
+                for wn, j in zip(self._wn, self.joints))
+        return phis
 
     def _propagate_continuous(self, q: tuple, t: float, t_end: float) -> tuple:
         """Before the clock sync: the average activation delay and a first-order lag (the
         equivalent lag of a second-order response)."""
         cmds = self._cmds
         i = self._active_index(t)
-        tau = self.equivalent_lag_s
+        tau0, tau1, tau2 = self.equivalent_lags_s
         cap = self.cap_s
         n_cmds = len(cmds)
         x0, x1, x2 = q[0], q[1], q[2]
@@ -222,20 +301,13 @@ class ServoEstimate:
             h = seg_end - t
             m = min(t - t_act, cap)
             r0, r1, r2 = c0 + b0 * m, c1 + b1 * m, c2 + b2 * m   # target at the segment start
-            if tau > 0:
-                # exact response of a first-order lag to r(t) = r0 + b (t - t_seg), b the
-                # target's slope in the segment (the rate while ramping, else 0)
-                a = math.exp(-h / tau)
-                if ramping:
-                    x0 = r0 + b0 * (h - tau) + (x0 - r0 + b0 * tau) * a
-                    x1 = r1 + b1 * (h - tau) + (x1 - r1 + b1 * tau) * a
-                    x2 = r2 + b2 * (h - tau) + (x2 - r2 + b2 * tau) * a
-                else:
-                    x0, x1, x2 = r0 + (x0 - r0) * a, r1 + (x1 - r1) * a, r2 + (x2 - r2) * a
-            elif ramping:
-                x0, x1, x2 = r0 + b0 * h, r1 + b1 * h, r2 + b2 * h
-            else:
-                x0, x1, x2 = r0, r1, r2
+            if not ramping:
+                b0 = b1 = b2 = 0.0
+            # exact response of a first-order lag to r(t) = r0 + b (t - t_seg), b the target's
+            # slope in the segment (the rate while ramping, else 0); per joint
+            x0 = _lag_step(x0, r0, b0, h, tau0)
+            x1 = _lag_step(x1, r1, b1, h, tau1)
+            x2 = _lag_step(x2, r2, b2, h, tau2)
             t = seg_end
             if t >= t_next_cmd:
                 i += 1
@@ -255,7 +327,15 @@ class ServoEstimate:
             self._cmds.popleft()
 
     def at_floats(self, t_s: float) -> tuple:
-        """:meth:`at` as a tuple of 3 floats (rad): the control law's per-frame query."""
+        """:meth:`at` as a tuple of 3 floats (rad): the control law's per-frame query. A joint
+        with its own delay (JointResponse.delay_s) is where its model was that much earlier."""
+        if not self._delayed:
+            return self._at_floats(t_s)
+        d0, d1, d2 = self.joint_delays_s
+        return (self._at_floats(t_s - d0)[0], self._at_floats(t_s - d1)[1],
+                self._at_floats(t_s - d2)[2])
+
+    def _at_floats(self, t_s: float) -> tuple:
         if t_s >= self._t:
             return self._propagate(self._q, self._t, t_s)[:3]
         for t_k, q_k in reversed(self._samples):

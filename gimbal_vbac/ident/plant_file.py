@@ -30,7 +30,8 @@ from ..config import Config, opt, read_small_text, replace_in
 from ..fileio import atomic_write
 
 __all__ = ["ServoFit", "ServosFit", "PlantFile", "PlantFileError", "load_plant_file",
-           "parse_plant_file", "write_plant_file", "apply_plant_file", "render_plant_file",
+           "parse_plant_file", "write_plant_file", "apply_plant_file", "plant_timing_model",
+           "render_plant_file",
            "JOINT_ROLES", "PLANT_FILE_VERSION"]
 
 PLANT_FILE_VERSION = 1
@@ -231,6 +232,27 @@ def _close(a, b) -> bool:
 
 
 # ---- using it ----------------------------------------------------------------------------
+
+def plant_timing_model(pf: PlantFile):
+    """The law's timing model with one response and delay per servo, from the servos' own
+    fits (a servo not identified gets the file's mean response and no delay of its own)."""
+    from ..control.guard import TimingModel
+    from ..control.servo_estimate import JointResponse
+    second = pf.response == "second_order"
+    mean = JointResponse(pf.servo_lag_s, pf.servo_natural_hz if second else None,
+                         pf.servo_damping if second and pf.servo_damping else 0.75)
+    joints = []
+    for role in JOINT_ROLES:
+        fit = getattr(pf.servos, role)
+        if fit is None:
+            joints.append(mean)
+            continue
+        so = fit.response == "second_order"
+        joints.append(JointResponse(fit.lag_s, fit.natural_hz if so else None,
+                                    fit.damping if so else 0.75,
+                                    fit.delay_s - pf.camera_latency_s))
+    return TimingModel.per_joint(pf.camera_latency_s, joints)
+
 
 def apply_plant_file(cfg: Config, pf: PlantFile) -> Config:
     """The config with the law's model of the loop (control.feedforward) from the plant file."""

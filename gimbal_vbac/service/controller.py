@@ -57,7 +57,7 @@ from ..link.units import pulse_us_to_angle, servo_arrays
 from ..telemetry import Command, CommandKind, CommandResult, LinkStatus, State, Telemetry
 from ..vision.tracker import FeatureTracker, LockError, TrackResult
 from ..ident.drift import DriftWatch
-from ..ident.plant_file import apply_plant_file, load_plant_file
+from ..ident.plant_file import apply_plant_file, load_plant_file, plant_timing_model
 from .commands import COMMANDS, RequestError
 from .supervisor import FrameGate, FreezeDetector, ResumeLimiter
 from .loop_health import LoopHealth
@@ -145,6 +145,9 @@ class Controller:
                                       cfg.tracker)
         self.K_proc = self.tracker.camera.K
         self.core = ControlCore(cfg)
+        if self.plant_file is not None:
+            # one response and delay per servo (the config's keys hold their means)
+            self.core.set_timing_model(plant_timing_model(self.plant_file))
         self.recorder = recorder if recorder is not None else Recorder(state_names=STATE_NAMES)
         self.notifier = notifier
         self.frame_hook = frame_hook

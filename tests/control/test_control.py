@@ -16,7 +16,7 @@ import pytest
 from gimbal_vbac.config import SIM_CONFIG, load_config, replace_in
 from gimbal_vbac.control.core import ControlCore, rotation_error_deg
 from gimbal_vbac.control.laws import SampleWindow
-from gimbal_vbac.control.servo_estimate import ServoEstimate
+from gimbal_vbac.control.servo_estimate import JointResponse, ServoEstimate
 from gimbal_vbac.control.ibvs import project_to_camera, target_grid
 from gimbal_vbac.control.kinematics import (forward_kinematics, homogeneous, invert_homogeneous, rotation_angle,
                                    rpy_deg_to_matrix, so3_exp)
@@ -266,8 +266,8 @@ class _ZipFormServo(ServoEstimate):
             seg_end = min(t_end, t_p + period)
             held = self._held_target(t_p)
             h = seg_end - t
-            if self._wn:
-                p00, p01, p10, p11 = self._phi(h)
+            if self._wn[0]:
+                p00, p01, p10, p11 = self._second_order_phis(h)[0]
                 es = [qq - hd for qq, hd in zip(q[:3], held)]
                 vs = q[3:]
                 q = tuple(hd + p00 * e + p01 * v for hd, e, v in zip(held, es, vs)) + \
@@ -361,3 +361,38 @@ def test_rotation_error_from_homography():
     H = K @ R @ np.linalg.inv(K) * 3.7   # any scale
     expected = math.degrees(rotation_angle(R))
     assert rotation_error_deg(H, K) == pytest.approx(expected, abs=1e-9)
+
+
+@pytest.mark.parametrize("grid", [False, True])
+def test_servo_model_per_joint_responses_and_delays(grid):
+    """Three joints with their own response (first order, two second orders) and their own
+    delay: joint j of the per-joint model is joint j of a one-response model with joint j's
+    response, queried delay_j earlier -- over a run of random setpoints, each query time."""
+    joints = (JointResponse(0.03, None, 0.75, 0.004), JointResponse(0.02, 7.0, 0.55, 0.0),
+              JointResponse(0.02, 13.0, 0.85, -0.002))
+    per_joint = ServoEstimate(np.zeros(3), 0.0, delay_s=0.010, lag_s=0.02)
+    per_joint.set_joints(joints)
+    singles = [ServoEstimate(np.zeros(3), 0.0, delay_s=0.010, lag_s=j.lag_s,
+                             natural_hz=j.natural_hz, damping=j.damping) for j in joints]
+    models = [per_joint] + singles
+    if grid:
+        for m in models:
+            m.set_period_grid(0.0013, 0.02, 0.0005)
+    rng = np.random.default_rng(7)
+    t = 0.0
+    for k in range(200):
+        t += rng.uniform(0.8, 1.2) / 45
+        for m in models:
+            m.advance(t + 0.001)
+        for dt in (-0.03, -0.01, 0.0, 0.012):
+            got = per_joint.at_floats(t + dt)
+            want = [singles[j].at_floats(t + dt - joints[j].delay_s)[j] for j in range(3)]
+            assert got == pytest.approx(want, abs=1e-12)
+        q, r = rng.normal(0, 0.3, 3), rng.normal(0, 0.5, 3) * (k % 5 != 0)
+        for m in models:
+            m.command(t + 0.001, q, r)
+    # and the joints really differ: the per-joint model is not one response for all
+    spread = [singles[j].at_floats(t)[0] for j in range(3)]
+    assert max(spread) - min(spread) > 1e-3
+    assert per_joint.equivalent_lags_s == pytest.approx(
+        (0.03, 2 * 0.55 / (2 * math.pi * 7.0), 2 * 0.85 / (2 * math.pi * 13.0)))

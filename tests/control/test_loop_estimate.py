@@ -198,7 +198,8 @@ def test_second_order_plant_is_recognised(truth):
     assert e.servo_natural_hz == pytest.approx(truth.natural_hz, rel=FINE_STEP)
     assert e.servo_lag_s == pytest.approx(truth.equivalent_lag_s, rel=FINE_STEP)
     assert e.camera_latency_s == pytest.approx(truth.latency_s, rel=FINE_STEP)
-    assert e.servo_natural_hz == pytest.approx(2 * 0.7 / e.servo_lag_s / (2 * math.pi))
+    for j in range(3):
+        assert est.joint_natural_hz(j) == pytest.approx(2 * 0.7 / est.lags_s[j] / (2 * math.pi))
 
 
 @pytest.mark.parametrize("truth", [Truth(0.030, natural_hz=7.0, damping=0.5),
@@ -209,8 +210,9 @@ def test_resonant_plant_chooses_second_order(truth):
     exact, but the second-order family wins clearly over every first-order candidate."""
     est = estimate_for(truth)
     assert est.second_order and est.natural_hz is not None
-    lat = est.latency_s * np.array(LoopEstimator.LATENCY_FACTORS + LoopEstimator.FINE_FACTORS)
-    lag = est.lag_s * np.array(LoopEstimator.LAG_FACTORS + LoopEstimator.FINE_FACTORS)
+    lat = np.concatenate([LoopEstimator.BOX_LATENCIES_S,
+                          est.latency_s * np.array(LoopEstimator.FINE_FACTORS)])
+    lag = np.concatenate([LoopEstimator.BOX_LAGS_S, est.lag_s * np.array(LoopEstimator.FINE_FACTORS)])
     s = est.scores(GRID, np.unique(lat), np.unique(lag), LEAD)
     assert s[:, :, 0].min() > 1.2 * s[:, :, 1].min()
 
@@ -221,13 +223,10 @@ def test_first_order_plant_is_not_taken_for_second_order():
     assert est.lag_s == pytest.approx(0.030, rel=FINE_STEP)
 
 
-@pytest.mark.xfail(strict=True, reason="loop_estimate.py LoopEstimator.update: from the shipped "
-                   "22 ms the coarse net jumps to ~46 ms (2.0 x 1.05, second order) when the "
-                   "truth is 60 ms / 45 ms first-order; from there the nets' next latencies (55, "
-                   "67 ms) straddle a +-5 % valley and none beats the estimate by 8 %, so it "
-                   "stays 23 % short (converged) while the truth scores 2.6x lower: seeds 1 and "
-                   "4 of 12")
 def test_recovers_a_long_latency_for_every_seed():
+    """60 ms / 45 ms from the shipped 22 / 20 ms: a net of factors around the estimate alone
+    settled at ~46 ms on seeds 1 and 4 (the next latencies of its net straddled a +-5 % valley);
+    the fixed net over the box (LoopEstimator.BOX_LATENCIES_S) reaches the truth."""
     truth = Truth(0.060, 0.045)
     wrong = []
     for seed in range(12):
@@ -269,12 +268,12 @@ def fake_scores(best: tuple[float, float, int], contrast: float):
     with score 1 / (1 + contrast), so the best beats any model away from it by ``contrast``."""
     lat0, lag0, f0 = best
 
-    def scores(grid, latencies_s, lags_s, lead_s=0.001):
+    def scores(grid, latencies_s, lags_s, lead_s=0.001, joint=None):
         d2 = np.log(latencies_s / lat0)[:, None] ** 2 + np.log(lags_s / lag0)[None, :] ** 2
         dip = np.where(d2 < 1e-6, 1.0 - 1.0 / (1.0 + contrast), 0.0)
-        out = np.ones((len(latencies_s), len(lags_s), 2))
-        out[:, :, f0] -= dip
-        return out
+        out = np.ones((len(latencies_s), len(lags_s), 2, 3))    # the same for each joint
+        out[:, :, f0] -= dip[:, :, None]
+        return out if joint is None else out[..., joint]
     return scores
 
 
@@ -290,12 +289,12 @@ def primed():
     return est
 
 
-# 44 ms = 22 ms x 2.0 and 26 ms = 20 ms x 1.3: on the coarse net
-ON_NET = (0.044, 0.026, 1)
+# on the box nets (the coarse pass)
+ON_NET = (LoopEstimator.BOX_LATENCIES_S[7], LoopEstimator.BOX_LAGS_S[3], 1)
 
 
 def test_an_improvement_below_min_improvement_does_not_move(primed, monkeypatch):
-    monkeypatch.setattr(primed, "scores", fake_scores(ON_NET, 0.07))
+    monkeypatch.setattr(primed, "joint_scores", fake_scores(ON_NET, 0.07))
     for _ in range(3):
         assert primed.update(GRID, LEAD) is False
     assert (primed.latency_s, primed.lag_s, primed.second_order) == (*GUESS, False)
@@ -304,23 +303,23 @@ def test_an_improvement_below_min_improvement_does_not_move(primed, monkeypatch)
 
 
 def test_a_clear_improvement_moves_on_its_second_proposal(primed, monkeypatch):
-    monkeypatch.setattr(primed, "scores", fake_scores(ON_NET, 0.09))
+    monkeypatch.setattr(primed, "joint_scores", fake_scores(ON_NET, 0.09))
     assert primed.update(GRID, LEAD) is False          # proposed once: one window may lie
     assert (primed.latency_s, primed.lag_s) == GUESS and not primed.converged
     assert primed.update(GRID, LEAD) is True           # proposed twice running: adopted
-    assert primed.latency_s == pytest.approx(0.044) and primed.lag_s == pytest.approx(0.026)
+    assert primed.latency_s == pytest.approx(ON_NET[0]) and primed.lag_s == pytest.approx(ON_NET[1])
     assert primed.second_order
-    assert primed.natural_hz == pytest.approx(2 * 0.7 / 0.026 / (2 * math.pi))
+    assert primed.natural_hz == pytest.approx(2 * 0.7 / ON_NET[1] / (2 * math.pi))
     assert primed.updates == 1 and primed.estimate().updates == 1
     # there now, the same landscape has nothing better: converged, stays
     assert primed.update(GRID, LEAD) is False and primed.converged
-    assert primed.latency_s == pytest.approx(0.044)
+    assert primed.latency_s == pytest.approx(ON_NET[0])
 
 
 def test_the_fine_pass_finds_a_best_off_the_coarse_net(primed, monkeypatch):
-    # 46.2 ms = 44 ms x 1.05, 24.7 ms = 26 ms x 0.95: only on the fine net around 44 / 26 ms
-    best = (0.044 * 1.05, 0.026 * 0.95, 0)
-    monkeypatch.setattr(primed, "scores", _with_coarse_hint(fake_scores(best, 0.5), ON_NET))
+    # off the box nets: only on the fine net around ON_NET
+    best = (ON_NET[0] * 1.05, ON_NET[1] * 0.95, 0)
+    monkeypatch.setattr(primed, "joint_scores", _with_coarse_hint(fake_scores(best, 0.5), ON_NET))
     primed.update(GRID, LEAD)
     assert primed.update(GRID, LEAD) is True
     assert primed.latency_s == pytest.approx(best[0]) and primed.lag_s == pytest.approx(best[1])
@@ -330,8 +329,8 @@ def test_the_fine_pass_finds_a_best_off_the_coarse_net(primed, monkeypatch):
 def _with_coarse_hint(scores, hint):
     """Add a shallow dip at ``hint`` (both families) so the coarse pass picks it; the fine pass
     around it then finds the real best."""
-    def wrapped(grid, latencies_s, lags_s, lead_s=0.001):
-        s = scores(grid, latencies_s, lags_s, lead_s)
+    def wrapped(grid, latencies_s, lags_s, lead_s=0.001, joint=None):
+        s = scores(grid, latencies_s, lags_s, lead_s, joint)
         d2 = np.log(latencies_s / hint[0])[:, None] ** 2 + np.log(lags_s / hint[1])[None, :] ** 2
         s[d2 < 1e-6] -= 0.2
         return s
@@ -339,12 +338,12 @@ def _with_coarse_hint(scores, hint):
 
 
 def test_alternating_proposals_never_move(primed, monkeypatch):
-    """Two windows favouring different models (44 vs 11 ms latency): neither is proposed twice
+    """Two windows favouring different models (41 vs 10 ms latency): neither is proposed twice
     running, so the estimate stays."""
     a = fake_scores(ON_NET, 0.5)
-    b = fake_scores((0.011, 0.010, 0), 0.5)               # 22 x 0.5, 20 x 0.5
+    b = fake_scores((LoopEstimator.BOX_LATENCIES_S[1], LoopEstimator.BOX_LAGS_S[0], 0), 0.5)
     for i in range(6):
-        monkeypatch.setattr(primed, "scores", a if i % 2 == 0 else b)
+        monkeypatch.setattr(primed, "joint_scores", a if i % 2 == 0 else b)
         assert primed.update(GRID, LEAD) is False
     assert (primed.latency_s, primed.lag_s) == GUESS and primed.updates == 0
 
@@ -353,17 +352,17 @@ def test_an_evaluation_without_improvement_clears_a_proposal(primed, monkeypatch
     flat = fake_scores(ON_NET, 0.0)
     a = fake_scores(ON_NET, 0.5)
     for scores, moved in ((a, False), (flat, False), (a, False), (a, True)):
-        monkeypatch.setattr(primed, "scores", scores)
+        monkeypatch.setattr(primed, "joint_scores", scores)
         assert primed.update(GRID, LEAD) is moved
-    assert primed.latency_s == pytest.approx(0.044)
+    assert primed.latency_s == pytest.approx(ON_NET[0])
 
 
 def test_reset_keeps_the_estimate_and_drops_the_history(primed, monkeypatch):
-    monkeypatch.setattr(primed, "scores", fake_scores(ON_NET, 0.5))
+    monkeypatch.setattr(primed, "joint_scores", fake_scores(ON_NET, 0.5))
     primed.update(GRID, LEAD)
     primed.update(GRID, LEAD)
     primed.reset()
-    assert primed.latency_s == pytest.approx(0.044) and primed.second_order
+    assert primed.latency_s == pytest.approx(ON_NET[0]) and primed.second_order
     assert primed.update(GRID, LEAD) is False and primed.evaluations == 2   # no data: no eval
 
 

@@ -14,7 +14,8 @@ from gimbal_vbac.config import SIM_CONFIG, ConfigError, load_config, replace_in
 from gimbal_vbac.ident.drift import DriftWatch
 from gimbal_vbac.ident.plant_file import (PlantFile, PlantFileError, ServoFit, ServosFit,
                                           apply_plant_file, load_plant_file,
-                                          render_plant_file, write_plant_file)
+                                          plant_timing_model, render_plant_file,
+                                          write_plant_file)
 from gimbal_vbac.telemetry import Telemetry
 
 REPO = Path(__file__).resolve().parents[2]
@@ -150,3 +151,29 @@ def test_telemetry_carries_the_estimate():
     assert back.plant_drift == "loop estimate off" and back.est_converged
     plain = Telemetry.from_json(Telemetry().to_json())
     assert math.isnan(plain.est_servo_natural_hz) and plain.plant_drift == ""
+
+
+def test_the_law_runs_each_servos_own_fit():
+    """The servos differ (the plant box draws each on its own): the law's model takes each
+    identified servo's response and delay, a servo not identified the file's mean response."""
+    from gimbal_vbac.control.core import ControlCore
+    from gimbal_vbac.control.servo_estimate import JointResponse
+    pf = plant(servos=ServosFit(
+        yaw=servo(delay_s=0.0290, response="first_order", lag_s=0.031, natural_hz=None,
+                  damping=None),
+        pitch=None,
+        roll=servo(delay_s=0.0320, natural_hz=12.0, damping=0.6)))
+    model = plant_timing_model(pf)
+    assert model.latency_s == 0.0301
+    assert model.joints == (JointResponse(0.031, None, 0.75, pytest.approx(-0.0011)),
+                            JointResponse(0.024, 9.5, 0.72, 0.0),
+                            JointResponse(0.024, 12.0, 0.6, pytest.approx(0.0019)))
+    cfg = load_config(SIM_CONFIG)
+    core = ControlCore(apply_plant_file(cfg, pf))
+    core.set_timing_model(model)
+    assert core.servo.joints == model.joints and core.camera_latency_s == 0.0301
+    law = core.law_impl
+    assert law.config_model == model and law.guard.arm.model == model
+    # the estimator starts from the same per-servo model
+    assert law.estimator.delays_s == pytest.approx([0.0290, 0.0301, 0.0320])
+    assert law.estimator.orders == [False, True, True]
