@@ -67,6 +67,7 @@ class ControlCore:
     def reset(self, q_cmd_rad: np.ndarray, t_s: float) -> None:
         """Start servoing from setpoint ``q_cmd_rad`` (at lock, after a fault, after homing)."""
         self.q_cmd = np.array(q_cmd_rad, dtype=float)   # setpoint last produced (rad)
+        self._reset_play(self.q_cmd)
         self.q_rate = np.zeros(3)                          # extrapolation rate sent with it (rad/s)
         self.servo.reset(self.q_cmd, t_s)
         self.law_impl.reset(self.q_cmd)
@@ -81,6 +82,7 @@ class ControlCore:
         into the law's terms) when it has one and is given one."""
         self.q_cmd = np.array(q_cmd_rad, dtype=float)
         self.q_rate = np.array(q_rate_rad_s, dtype=float)
+        self._reset_play(self.q_cmd)
         self.law_impl.reset(self.q_cmd)
         fit = getattr(self.law_impl, "disturbance", None)
         if fit is not None and disturbance is not None and disturbance.t_s is not None:
@@ -88,7 +90,7 @@ class ControlCore:
 
     def commanded(self, t_write_s: float) -> None:
         """The current setpoint was written to the link at ``t_write_s`` (feeds the servo model)."""
-        t_act = self.servo.command(t_write_s, self.q_cmd, self.q_rate)
+        t_act = self.servo.command(t_write_s, self.q_sent, self.q_rate)
         hook = getattr(self.law_impl, "commanded", None)
         if hook is not None:
             _, q, rate, _ = self.servo.last_command   # the floats the servo model keeps
@@ -123,6 +125,7 @@ class ControlCore:
         estimate when the hold law takes over again)."""
         self.q_cmd = np.array(out.q_cmd_rad, float)
         self.q_rate = np.array(out.q_rate_rad_s, float)
+        self._reset_play(self.q_cmd)
         return out
 
     # ---------------------------------------------------------------- per frame
@@ -188,7 +191,8 @@ class ControlCore:
         q_rate = [0.0 if lim else r for r, lim in zip(q_rate, at_limit)]
         self.q_cmd = np.array(q_new)
         self.q_rate = np.array(q_rate)
-        return ControlOutput(np.array(q_new), np.array(q_dot), np.array(q_rate),
+        self.q_sent = self._through_play(q_new)
+        return ControlOutput(self.q_sent.copy(), np.array(q_dot), np.array(q_rate),
                              np.array(at_limit), float(gain), error_norm, horizon_s)
 
     def commit(self, q_new: np.ndarray, q_dot: np.ndarray, q_rate: np.ndarray,
@@ -197,16 +201,55 @@ class ControlCore:
         """The law's setpoint becomes the core's (no extrapolation at a joint limit)."""
         self.q_cmd = q_new
         self.q_rate = np.where(at_limit, 0.0, q_rate)
-        return ControlOutput(q_new.copy(), q_dot, self.q_rate.copy(), at_limit, float(gain),
-                             error_norm, horizon_s)
+        self.q_sent = self._through_play(q_new.tolist())
+        return ControlOutput(self.q_sent.copy(), q_dot, self.q_rate.copy(), at_limit,
+                             float(gain), error_norm, horizon_s)
 
     def hold(self) -> ControlOutput:
         """No usable measurement: keep the last setpoint (RECOVER, FAULT)."""
         self.q_rate = np.zeros(3)
         w = self.wrist
-        return ControlOutput(self.q_cmd.copy(), np.zeros(3), np.zeros(3),
+        return ControlOutput(self.q_sent.copy(), np.zeros(3), np.zeros(3),
                              (self.q_cmd <= w.lower_rad) | (self.q_cmd >= w.upper_rad), 0.0,
                              math.nan, 0.0)
+
+    # ---------------------------------------------------------------- backlash
+
+    # The law's setpoint is where the joint (the camera) should be. With play between a
+    # servo's horn and the camera stage (JointResponse.backlash_rad: a plant file's fit), the
+    # joint moves only while the horn pushes it: the horn is sent half the play ahead in the
+    # direction of motion, so a reversal takes up the play at once instead of standing still
+    # for it (the servo model, ServoEstimate, follows the joint through the same play). The
+    # direction flips only once the setpoint has come back PLAY_HYSTERESIS of the play from
+    # its furthest point: measurement noise at rest must not throw the horn across the gap
+    # every frame. q_sent: what goes to the firmware.
+
+    PLAY_HYSTERESIS = 0.25
+
+    def _reset_play(self, q: np.ndarray) -> None:
+        self._play_dir = [0, 0, 0]              # -1, 0 (not moved yet), +1 per joint
+        self._play_ref = q.tolist()             # the setpoint's furthest point since a flip
+        self.q_sent = q.copy()
+
+    def _through_play(self, q_new: list) -> np.ndarray:
+        half = self.servo._half_play
+        if half is None:
+            return np.array(q_new)
+        out = []
+        w = self.wrist
+        for j in range(3):
+            q, h = q_new[j], half[j]
+            d, ref = self._play_dir[j], self._play_ref[j]
+            eps = self.PLAY_HYSTERESIS * 2.0 * h
+            if d > 0 and q > ref or d < 0 and q < ref:
+                ref = q                          # further on in the current direction
+            elif d >= 0 and q < ref - eps:
+                d, ref = -1, q                   # (d 0: not moved yet, from where it rests)
+            elif d <= 0 and q > ref + eps:
+                d, ref = 1, q
+            self._play_dir[j], self._play_ref[j] = d, ref
+            out.append(min(max(q + d * h, float(w.lower_rad[j])), float(w.upper_rad[j])))
+        return np.array(out)
 
 
 def rotation_error_deg(H_cur_to_ref: np.ndarray, K: np.ndarray) -> float:

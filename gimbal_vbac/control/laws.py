@@ -154,14 +154,17 @@ class FeedforwardLaw:
 
     def set_timing_model(self, model: TimingModel) -> None:
         """Run ``model`` as the law's model of the loop (a plant file's per-servo fits, from
-        the controller): the guard starts afresh with it at START_LEVEL, the estimator starts
-        from it, joint by joint."""
+        the controller): measured on this plant, not guessed, so the guard starts afresh with
+        it at the full level (and still steps down should the error blow up); the estimator
+        starts from it, joint by joint. Measured on the plant box with the true per-servo
+        model (docs/control.md, "Robustness"): starting at the rate level and trying up left
+        the low-latency plants at rate, 0.84-0.95 deg instead of 0.42-0.46."""
         self.config_model = model
         est = self.estimator
         est.delays_s = [model.latency_s + j.delay_s for j in model.responses()]
         est.lags_s = [j.equivalent_lag_s for j in model.responses()]
         est.orders = [j.natural_hz is not None for j in model.responses()]
-        self.guard = TrialGuard(self.START_LEVEL if self.guard_enabled else self.FULL, model)
+        self.guard = TrialGuard(self.FULL, model)
         self._apply_pending = True
 
     def reset(self, q_cmd_rad: np.ndarray) -> None:

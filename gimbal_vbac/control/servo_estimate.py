@@ -23,13 +23,16 @@ class JointResponse:
     """How one servo follows its pulse: first order with ``lag_s`` (``natural_hz`` None), or
     second order (``natural_hz`` Hz, ``damping``); and ``delay_s``, this joint's own delay
     beyond the camera latency the law assumes (s; the servo's dead time, or where its measured
-    delay differs from the mean). The three servos of one gimbal differ (the plant box draws
-    each on its own: 6-15 Hz), so the model is per joint."""
+    delay differs from the mean); ``backlash_rad``, the play between the horn (what the
+    response moves) and the joint (what the camera sees: it moves only when the horn pushes
+    it). The three servos of one gimbal differ (the plant box draws each on its own: 6-15
+    Hz), so the model is per joint."""
 
     lag_s: float
     natural_hz: Optional[float] = None
     damping: float = 0.75
     delay_s: float = 0.0
+    backlash_rad: float = 0.0       # total play between the horn and the camera stage
 
     @property
     def equivalent_lag_s(self) -> float:
@@ -128,7 +131,11 @@ class ServoEstimate:
             raise ValueError(f"expected 3 joint responses, got {len(joints)}")
         self.joints = tuple(JointResponse(float(j.lag_s),
                                           None if j.natural_hz is None else float(j.natural_hz),
-                                          float(j.damping), float(j.delay_s)) for j in joints)
+                                          float(j.damping), float(j.delay_s),
+                                          float(j.backlash_rad)) for j in joints)
+        # half the play per joint (rad); None without play (the joints are the horns)
+        half = tuple(0.5 * j.backlash_rad for j in self.joints)
+        self._half_play = half if any(half) else None
         self._wn = tuple(2.0 * math.pi * j.natural_hz if j.natural_hz else 0.0
                          for j in self.joints)
         self._tau = tuple(j.lag_s for j in self.joints)
@@ -181,8 +188,10 @@ class ServoEstimate:
     # us with it, measured standalone). Arrays at the interface.
 
     def reset(self, q_rad: np.ndarray, t_s: float) -> None:
-        # the state: 3 angles, then (second-order response) 3 rates
-        q = tuple(np.asarray(q_rad, dtype=float).reshape(3).tolist()) + (0.0, 0.0, 0.0)
+        # the state: 3 horn angles, (second-order response) 3 rates, 3 joint angles (the
+        # horns', centred in their play)
+        q3 = tuple(np.asarray(q_rad, dtype=float).reshape(3).tolist())
+        q = q3 + (0.0, 0.0, 0.0) + q3
         # commands: (t_act, q, rate, rate != 0); the first one is the state we start from
         self._cmds: deque[tuple[float, tuple, tuple, bool]] = deque(
             [(float(t_s), q, (0.0, 0.0, 0.0), False)])
@@ -241,7 +250,8 @@ class ServoEstimate:
     def _propagate_held(self, q: tuple, t: float, t_end: float) -> tuple:
         t0, period = self._grid
         k = math.floor((t - t0) / period + 1e-9)          # period start at or before t
-        x0, x1, x2, v0, v1, v2 = q
+        x0, x1, x2, v0, v1, v2, p0, p1, p2 = q
+        play = self._half_play
         while t < t_end:
             t_p = t0 + k * period
             seg_end = min(t_end, t_p + period)
@@ -255,9 +265,17 @@ class ServoEstimate:
             x0, v0 = h0 + a00 * e0 + a01 * v0, a10 * e0 + a11 * v0
             x1, v1 = h1 + b00 * e1 + b01 * v1, b10 * e1 + b11 * v1
             x2, v2 = h2 + c00 * e2 + c01 * v2, c10 * e2 + c11 * v2
+            if play is not None:
+                # the joint moves only when the horn pushes it (at the segment's end: within a
+                # period the horn's motion is monotonic but for an overshoot's turn)
+                p0 = min(max(p0, x0 - play[0]), x0 + play[0])
+                p1 = min(max(p1, x1 - play[1]), x1 + play[1])
+                p2 = min(max(p2, x2 - play[2]), x2 + play[2])
             t = seg_end
             k += 1
-        return (x0, x1, x2, v0, v1, v2)
+        if play is None:
+            p0, p1, p2 = x0, x1, x2
+        return (x0, x1, x2, v0, v1, v2, p0, p1, p2)
 
     def _phis(self, h: float) -> tuple:
         """The three joints' transitions over h seconds: a first-order joint's exactly, a
@@ -291,9 +309,11 @@ class ServoEstimate:
         cap = self.cap_s
         n_cmds = len(cmds)
         x0, x1, x2 = q[0], q[1], q[2]
+        p0, p1, p2 = q[6], q[7], q[8]
+        play = self._half_play
         while t < t_end:
             t_act, q_c, (b0, b1, b2), moving = cmds[i]      # (q_c: 3 angles, or the
-            c0, c1, c2 = q_c[0], q_c[1], q_c[2]             # reset's 6-long state)
+            c0, c1, c2 = q_c[0], q_c[1], q_c[2]             # reset's 9-long state)
             t_next_cmd = cmds[i + 1][0] if i + 1 < n_cmds else math.inf
             ramp_end = t_act + cap
             ramping = moving and t < ramp_end
@@ -308,10 +328,16 @@ class ServoEstimate:
             x0 = _lag_step(x0, r0, b0, h, tau0)
             x1 = _lag_step(x1, r1, b1, h, tau1)
             x2 = _lag_step(x2, r2, b2, h, tau2)
+            if play is not None:
+                p0 = min(max(p0, x0 - play[0]), x0 + play[0])
+                p1 = min(max(p1, x1 - play[1]), x1 + play[1])
+                p2 = min(max(p2, x2 - play[2]), x2 + play[2])
             t = seg_end
             if t >= t_next_cmd:
                 i += 1
-        return (x0, x1, x2, 0.0, 0.0, 0.0)
+        if play is None:
+            p0, p1, p2 = x0, x1, x2
+        return (x0, x1, x2, 0.0, 0.0, 0.0, p0, p1, p2)
 
     def advance_to(self, t_s: float) -> None:
         """Propagate the estimate to ``t_s`` and record it in the history (the per-frame
@@ -337,16 +363,16 @@ class ServoEstimate:
 
     def _at_floats(self, t_s: float) -> tuple:
         if t_s >= self._t:
-            return self._propagate(self._q, self._t, t_s)[:3]
+            return self._propagate(self._q, self._t, t_s)[6:]
         for t_k, q_k in reversed(self._samples):
             if t_k <= t_s:
-                return self._propagate(q_k, t_k, t_s)[:3]
-        return self._samples[0][1][:3]
+                return self._propagate(q_k, t_k, t_s)[6:]
+        return self._samples[0][1][6:]
 
     def advance(self, t_s: float) -> np.ndarray:
         """Propagate the estimate to ``t_s`` and record it in the history."""
         self.advance_to(t_s)
-        return np.array(self._q[:3])
+        return np.array(self._q[6:])
 
     def at(self, t_s: float) -> np.ndarray:
         """Estimated joint angles at time ``t_s`` (past: from the recorded history)."""

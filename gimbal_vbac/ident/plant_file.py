@@ -233,6 +233,9 @@ def _close(a, b) -> bool:
 
 # ---- using it ----------------------------------------------------------------------------
 
+PLAY_FROM_FIT = True     # the law compensates the play identify measured (ControlCore)
+
+
 def plant_timing_model(pf: PlantFile):
     """The law's timing model with one response and delay per servo, from the servos' own
     fits (a servo not identified gets the file's mean response and no delay of its own)."""
@@ -250,7 +253,8 @@ def plant_timing_model(pf: PlantFile):
         so = fit.response == "second_order"
         joints.append(JointResponse(fit.lag_s, fit.natural_hz if so else None,
                                     fit.damping if so else 0.75,
-                                    fit.delay_s - pf.camera_latency_s))
+                                    fit.delay_s - pf.camera_latency_s,
+                                    math.radians(fit.backlash_deg) if PLAY_FROM_FIT else 0.0))
     return TimingModel.per_joint(pf.camera_latency_s, joints)
 
 

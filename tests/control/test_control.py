@@ -277,9 +277,10 @@ class _ZipFormServo(ServoEstimate):
                 q = tuple(hd + (qq - hd) * a for hd, qq in zip(held, q[:3])) + (0.0, 0.0, 0.0)
             else:
                 q = held + (0.0, 0.0, 0.0)
+            q = q[:6]
             t = seg_end
             k += 1
-        return q
+        return q[:6] + q[:3]                    # no play: the joints are the horns
 
     def _propagate_continuous(self, q, t, t_end):
         cmds = self._cmds
@@ -307,7 +308,7 @@ class _ZipFormServo(ServoEstimate):
             t = seg_end
             if t >= t_next_cmd:
                 i += 1
-        return tuple(q) + (0.0, 0.0, 0.0)
+        return tuple(q) + (0.0, 0.0, 0.0) + tuple(q)
 
 
 @pytest.mark.parametrize("model", ["continuous", "continuous no lag", "held", "held no lag",
@@ -396,3 +397,55 @@ def test_servo_model_per_joint_responses_and_delays(grid):
     assert max(spread) - min(spread) > 1e-3
     assert per_joint.equivalent_lags_s == pytest.approx(
         (0.03, 2 * 0.55 / (2 * math.pi * 7.0), 2 * 0.85 / (2 * math.pi * 13.0)))
+
+
+def test_servo_model_joint_follows_the_horn_through_its_play():
+    """With play b between horn and joint, the joint (what the camera sees) moves only when
+    the horn pushes it: it trails a rising horn by b/2, stands still while a reversing horn
+    crosses the gap, then trails it by b/2 the other way."""
+    b = math.radians(0.5)
+    m = ServoEstimate(np.zeros(3), 0.0, delay_s=0.0, lag_s=0.0)
+    m.set_joints((JointResponse(0.0, backlash_rad=b),) * 3)
+    deg = math.radians
+    horn_then_joint = [(1.0, 1.0 - 0.25), (2.0, 2.0 - 0.25), (1.9, 1.75), (1.6, 1.75),
+                       (1.4, 1.4 + 0.25), (1.6, 1.65)]
+    t = 0.0
+    for horn_deg, joint_deg in horn_then_joint:
+        t += 0.05
+        m.command(t, np.full(3, deg(horn_deg)))
+        got = m.advance(t + 0.01)
+        np.testing.assert_allclose(got, deg(joint_deg), atol=1e-12)
+
+
+def test_the_core_sends_the_horn_half_the_play_ahead():
+    """The backlash inverse (ControlCore): while the setpoint rises the horn is sent b/2 above
+    it, after the setpoint has come back a quarter of the play the horn goes b/2 below; noise
+    smaller than that at rest does not throw the horn across the gap. Through the servo
+    model's play the joint is then where the setpoint is."""
+    cfg = load_config(SIM_CONFIG)
+    core = ControlCore(cfg)
+    b = math.radians(0.5)
+    core.servo.set_joints((JointResponse(0.0, backlash_rad=b),) * 3)
+    core.reset(core.wrist.home_rad, 0.0)
+    home = core.wrist.home_rad
+    h = b / 2
+    steps = [0.2, 0.4, 0.6, 0.55, 0.5, 0.45, 0.3, 0.1, 0.12, 0.09, 0.11]   # deg, joint 0
+    want_dir = [1, 1, 1, 1, 1, -1, -1, -1, -1, -1, -1]
+    # the joint: at the setpoint, but while a reversal is within the hysteresis (0.55, 0.5:
+    # the play not yet taken up; 0.12, 0.11: noise-sized moves back, the horn stays put)
+    want_joint = [0.2, 0.4, 0.6, 0.6, 0.6, 0.45, 0.3, 0.1, 0.1, 0.09, 0.09]
+    t = 0.0
+    for q_deg, d, joint_deg in zip(steps, want_dir, want_joint):
+        q = home + np.array([math.radians(q_deg), 0.0, 0.0])
+        out = core.commit_floats(q.tolist(), [0.0] * 3, [0.0] * 3, [False] * 3, 1.0, 0.0, 0.0)
+        assert out.q_cmd_rad[0] == pytest.approx(q[0] + d * h)
+        np.testing.assert_array_equal(core.q_cmd, q)         # the law's setpoint stays
+        t += 0.05
+        core.commanded(t)
+        joint = core.servo.advance(t + 0.02)[0]   # (acts actuation_delay_s later)
+        assert joint == pytest.approx(home[0] + math.radians(joint_deg), abs=1e-12)
+    # without play nothing is added
+    plain = ControlCore(cfg)
+    out = plain.commit_floats((home + 0.01).tolist(), [0.0] * 3, [0.0] * 3, [False] * 3,
+                              1.0, 0.0, 0.0)
+    np.testing.assert_array_equal(out.q_cmd_rad, home + 0.01)

@@ -165,15 +165,17 @@ def test_the_law_runs_each_servos_own_fit():
         roll=servo(delay_s=0.0320, natural_hz=12.0, damping=0.6)))
     model = plant_timing_model(pf)
     assert model.latency_s == 0.0301
-    assert model.joints == (JointResponse(0.031, None, 0.75, pytest.approx(-0.0011)),
-                            JointResponse(0.024, 9.5, 0.72, 0.0),
-                            JointResponse(0.024, 12.0, 0.6, pytest.approx(0.0019)))
+    play = math.radians(0.4)           # servo()'s backlash_deg
+    assert model.joints == (JointResponse(0.031, None, 0.75, pytest.approx(-0.0011), play),
+                            JointResponse(0.024, 9.5, 0.72, 0.0, 0.0),
+                            JointResponse(0.024, 12.0, 0.6, pytest.approx(0.0019), play))
     cfg = load_config(SIM_CONFIG)
     core = ControlCore(apply_plant_file(cfg, pf))
     core.set_timing_model(model)
     assert core.servo.joints == model.joints and core.camera_latency_s == 0.0301
     law = core.law_impl
     assert law.config_model == model and law.guard.arm.model == model
+    assert law.level_name == "full"            # measured, not guessed: no climb from rate
     # the estimator starts from the same per-servo model
     assert law.estimator.delays_s == pytest.approx([0.0290, 0.0301, 0.0320])
     assert law.estimator.orders == [False, True, True]
