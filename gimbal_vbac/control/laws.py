@@ -117,6 +117,7 @@ class FeedforwardLaw:
         self.guard_events: list[tuple[float, str, str, str]] = []   # (t, from, to, why)
         self.guard_event_count = 0
         self._t_estimate = -math.inf
+        self._evaluation = None          # the estimator's evaluation in progress (a generator)
         # q*, its rate and acceleration (control/disturbance.py; the modes use the same fit)
         self.disturbance = DisturbanceFit(self.filter_hz)
         self.reset(np.radians(cfg.kinematics.home_deg))
@@ -171,6 +172,7 @@ class FeedforwardLaw:
         self.disturbance.reset(q_cmd_rad)     # q*, its rate q_dot* (rad/s) and acceleration
         self._t_last: float | None = None
         self.estimator.reset()
+        self._evaluation = None
         self.guard.restart()
         self._apply_pending = True
 
@@ -241,12 +243,19 @@ class FeedforwardLaw:
 
     def background(self, core, t_now_s: float) -> None:
         """Off the latency path (after the setpoint is written): re-estimate the loop's timing
-        every ESTIMATE_PERIOD_S; the estimate is a proposal the guard may try."""
-        if not self.estimate_timing or t_now_s - self._t_estimate < self.ESTIMATE_PERIOD_S \
-                or core.servo.period_grid is None:
+        every ESTIMATE_PERIOD_S, one scoring pass of the evaluation per call (a whole one
+        blocked the event loop ~12 ms here); the estimate is a proposal the guard may try."""
+        if not self.estimate_timing:
             return
-        self._t_estimate = t_now_s
-        self.estimator.update(core.servo.period_grid, core.servo.lead_s)
+        if self._evaluation is None:
+            if t_now_s - self._t_estimate < self.ESTIMATE_PERIOD_S \
+                    or core.servo.period_grid is None:
+                return
+            self._t_estimate = t_now_s
+            self._evaluation = self.estimator.evaluation(core.servo.period_grid,
+                                                         core.servo.lead_s)
+        if next(self._evaluation, False) is not None:
+            self._evaluation = None          # its last step (whether the estimate moved)
 
     # Trials of the estimator's timing at the running level: measured on the plant box they
     # lost the view more often than they won (docs/control.md, "Robustness"); the estimate

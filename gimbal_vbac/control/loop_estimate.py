@@ -188,20 +188,35 @@ class LoopEstimator:
     # ------------------------------------------------------------------ evaluation
 
     def update(self, grid: Optional[tuple[float, float]], lead_s: float = 0.001) -> bool:
-        """Score the candidates on the history and move each joint's estimate; True when one
-        moved. ``grid``: (host time of a firmware period start, period) from the clock sync
-        (None: not synchronised yet -- nothing to evaluate against); ``lead_s``: the firmware
-        computes a period's pulse this long before the period starts."""
+        """One whole evaluation (:meth:`evaluation` run to its end): score the candidates on
+        the history and move each joint's estimate; True when one moved. ``grid``: (host time
+        of a firmware period start, period) from the clock sync (None: not synchronised yet --
+        nothing to evaluate against); ``lead_s``: the firmware computes a period's pulse this
+        long before the period starts."""
+        moved = False
+        for moved in self.evaluation(grid, lead_s):
+            pass
+        return bool(moved)
+
+    def evaluation(self, grid: Optional[tuple[float, float]], lead_s: float = 0.001):
+        """:meth:`update` in steps, for a caller that must not block for all of it (the law's
+        background step, once per frame: the passes cost 1.5-5 ms each here, the whole ~12
+        ms, several times that on the board's A53): a generator yielding None after each
+        scoring pass and, last, whether an estimate moved. It scores a snapshot of the
+        history taken when it starts."""
         if grid is None or len(self._obs) < 30 or len(self._cmds) < 10:
-            return False
+            yield False
+            return
+        data = self._snapshot()
         # the box nets and each joint's estimate (so that it is scored), then finer passes
         lat = np.unique(np.clip(np.concatenate([self.BOX_LATENCIES_S, self.delays_s]),
                                 *self.latency_range_s))
         lag = np.unique(np.clip(np.concatenate([self.BOX_LAGS_S, self.lags_s]),
                                 *self.lag_range_s))
-        scores = self.joint_scores(grid, lat, lag, lead_s)           # (J, K, 2, 3)
+        scores = self.joint_scores(grid, lat, lag, lead_s, data=data)  # (J, K, 2, 3)
         if scores is None:
-            return False
+            yield False
+            return
         self.evaluations += 1
         moved = False
         curs, bests = [], []
@@ -216,7 +231,8 @@ class LoopEstimator:
             for factors in (self.FINE_FACTORS,):
                 fine_lat = np.unique(np.clip(lat_j * np.array(factors), *self.latency_range_s))
                 fine_lag = np.unique(np.clip(lag_j * np.array(factors), *self.lag_range_s))
-                fine = self.joint_scores(grid, fine_lat, fine_lag, lead_s, joint=j)
+                yield None
+                fine = self.joint_scores(grid, fine_lat, fine_lag, lead_s, joint=j, data=data)
                 if fine is None:
                     break
                 fine_j = fine[:, :, f]
@@ -250,7 +266,7 @@ class LoopEstimator:
         self.converged = self.contrast <= self.MIN_IMPROVEMENT
         if moved:
             self.updates += 1
-        return moved
+        yield moved
 
     @property
     def natural_hz(self) -> Optional[float]:
@@ -267,17 +283,21 @@ class LoopEstimator:
         s = self.joint_scores(grid, latencies_s, lags_s, lead_s)
         return None if s is None else np.sqrt(np.mean(s * s, axis=3))
 
+    def _snapshot(self) -> tuple:
+        """The history as arrays: (t_capture (N,), J^+ e (N, 3), t_act (M,), q (M, 3), rate
+        (M, 3))."""
+        return (np.array([o[0] for o in self._obs]), np.array([o[1] for o in self._obs]),
+                np.array([c[0] for c in self._cmds]), np.array([c[1] for c in self._cmds]),
+                np.array([c[2] for c in self._cmds]))
+
     def joint_scores(self, grid: tuple[float, float], latencies_s: np.ndarray,
-                     lags_s: np.ndarray, lead_s: float = 0.001,
-                     joint: Optional[int] = None) -> Optional[np.ndarray]:
+                     lags_s: np.ndarray, lead_s: float = 0.001, joint: Optional[int] = None,
+                     data: Optional[tuple] = None) -> Optional[np.ndarray]:
         """Residual RMS (rad) of each joint's q* for every candidate: (latency J, equivalent
         lag K, family 2: first-order lag, second-order with DAMPING and the same 2 zeta / wn,
-        joint 3); ``joint`` given, that joint's alone (J, K, 2)."""
-        t_cap = np.array([o[0] for o in self._obs])
-        y = np.array([o[1] for o in self._obs])                      # (N, 3)
-        t_act = np.array([c[0] for c in self._cmds])
-        q_c = np.array([c[1] for c in self._cmds])
-        r_c = np.array([c[2] for c in self._cmds])
+        joint 3); ``joint`` given, that joint's alone (J, K, 2). ``data``: a
+        :meth:`_snapshot` of the history to score (default: the history now)."""
+        t_cap, y, t_act, q_c, r_c = self._snapshot() if data is None else data
         t0, period = grid
         # the replay starts at a period start after the first setpoint (the servo state is
         # taken as settled there) and scores the frames exposed SETTLE_S later

@@ -268,7 +268,7 @@ def fake_scores(best: tuple[float, float, int], contrast: float):
     with score 1 / (1 + contrast), so the best beats any model away from it by ``contrast``."""
     lat0, lag0, f0 = best
 
-    def scores(grid, latencies_s, lags_s, lead_s=0.001, joint=None):
+    def scores(grid, latencies_s, lags_s, lead_s=0.001, joint=None, data=None):
         d2 = np.log(latencies_s / lat0)[:, None] ** 2 + np.log(lags_s / lag0)[None, :] ** 2
         dip = np.where(d2 < 1e-6, 1.0 - 1.0 / (1.0 + contrast), 0.0)
         out = np.ones((len(latencies_s), len(lags_s), 2, 3))    # the same for each joint
@@ -329,7 +329,7 @@ def test_the_fine_pass_finds_a_best_off_the_coarse_net(primed, monkeypatch):
 def _with_coarse_hint(scores, hint):
     """Add a shallow dip at ``hint`` (both families) so the coarse pass picks it; the fine pass
     around it then finds the real best."""
-    def wrapped(grid, latencies_s, lags_s, lead_s=0.001, joint=None):
+    def wrapped(grid, latencies_s, lags_s, lead_s=0.001, joint=None, data=None):
         s = scores(grid, latencies_s, lags_s, lead_s, joint)
         d2 = np.log(latencies_s / hint[0])[:, None] ** 2 + np.log(lags_s / hint[1])[None, :] ** 2
         s[d2 < 1e-6] -= 0.2
@@ -398,3 +398,40 @@ def test_a_history_of_float_tuples_scores_as_one_of_arrays():
     a.observe(obs[-1][0] + 0.02, y)
     y[:] = 5.0
     assert np.array_equal(a._obs[-1][1], np.ones(3))
+
+
+def test_an_evaluation_in_steps_is_one_update_on_a_snapshot():
+    """The law runs an evaluation one scoring pass per frame (LoopEstimator.evaluation): each
+    step scores once, frames arriving meanwhile do not enter it, and the result is the
+    whole update's -- the same estimate, bit for bit."""
+    obs, setpoints = loop_data(Truth(0.040, 0.035))
+    whole, stepped = LoopEstimator(*GUESS), LoopEstimator(*GUESS)
+    for est in (whole, stepped):
+        for o in obs[:120]:
+            est.observe(*o)
+        for c in setpoints[:120]:
+            est.commanded(*c)
+    calls = []
+    real = stepped.joint_scores
+
+    def counted(*a, **kw):
+        calls.append(kw.get("joint"))
+        return real(*a, **kw)
+    stepped.joint_scores = counted
+    for _ in range(2):                      # a move needs two evaluations
+        moved_whole = whole.update(GRID, LEAD)
+        before = len(calls)
+        steps = []
+        for i, r in enumerate(stepped.evaluation(GRID, LEAD)):
+            steps.append((len(calls) - before, r))
+            if i == 0:                       # a frame arrives mid-evaluation: not scored
+                stepped.observe(obs[130][0], np.zeros(3))
+        whole.observe(obs[130][0], np.zeros(3))
+        assert [r for _, r in steps][:-1] == [None] * (len(steps) - 1)
+        assert steps[-1][1] == moved_whole
+        # one scoring pass per step: the box nets, then one fine pass per joint
+        assert [n for n, _ in steps] == [1, 2, 3, 4]
+        assert calls[-4:] == [None, 0, 1, 2]
+    assert moved_whole
+    assert (stepped.delays_s, stepped.lags_s, stepped.orders) == \
+        (whole.delays_s, whole.lags_s, whole.orders)
