@@ -39,6 +39,8 @@ ROOT = Path(__file__).resolve().parents[2]
                                                "got '0'"),
     ("bench_robustness.py", ["--no-identified", "--duration", "x"],
      "argument --duration: expected a number > 0, got 'x'"),
+    ("bench_known_plant.py", ["--plants", "-1"], "argument --plants: expected a positive "
+                                                 "integer, got '-1'"),
 ])
 def test_bad_flags(tool, args, expected):
     p = subprocess.run([sys.executable, str(ROOT / "tools" / tool), *args],
@@ -49,7 +51,8 @@ def test_bad_flags(tool, args, expected):
 
 @pytest.mark.parametrize("tool", ["bench_step.py", "bench_pipeline.py", "bench_visp.py",
                                   "bench_closed_loop.py", "bench_memory.py",
-                                  "bench_ui_isolation.py", "bench_socket_abuse.py"])
+                                  "bench_ui_isolation.py", "bench_socket_abuse.py",
+                                  "bench_known_plant.py"])
 def test_bad_config_file(tmp_path, tool):
     bad = tmp_path / "bad.yaml"
     bad.write_text("tracker:\n  pyramid_level: 2\n")
