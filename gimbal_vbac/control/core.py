@@ -191,8 +191,8 @@ class ControlCore:
         q_rate = [0.0 if lim else r for r, lim in zip(q_rate, at_limit)]
         self.q_cmd = np.array(q_new)
         self.q_rate = np.array(q_rate)
-        self.q_sent = self._through_play(q_new)
-        return ControlOutput(self.q_sent.copy(), np.array(q_dot), np.array(q_rate),
+        self.q_sent = self.q_cmd if self.servo._half_play is None else self._through_play(q_new)
+        return ControlOutput(np.array(self.q_sent), np.array(q_dot), np.array(q_rate),
                              np.array(at_limit), float(gain), error_norm, horizon_s)
 
     def commit(self, q_new: np.ndarray, q_dot: np.ndarray, q_rate: np.ndarray,
@@ -201,7 +201,8 @@ class ControlCore:
         """The law's setpoint becomes the core's (no extrapolation at a joint limit)."""
         self.q_cmd = q_new
         self.q_rate = np.where(at_limit, 0.0, q_rate)
-        self.q_sent = self._through_play(q_new.tolist())
+        self.q_sent = self.q_cmd if self.servo._half_play is None else \
+            self._through_play(q_new.tolist())
         return ControlOutput(self.q_sent.copy(), q_dot, self.q_rate.copy(), at_limit,
                              float(gain), error_norm, horizon_s)
 
@@ -229,12 +230,10 @@ class ControlCore:
     def _reset_play(self, q: np.ndarray) -> None:
         self._play_dir = [0, 0, 0]              # -1, 0 (not moved yet), +1 per joint
         self._play_ref = q.tolist()             # the setpoint's furthest point since a flip
-        self.q_sent = q.copy()
+        self.q_sent = q                         # (the same array while there is no play)
 
     def _through_play(self, q_new: list) -> np.ndarray:
         half = self.servo._half_play
-        if half is None:
-            return np.array(q_new)
         out = []
         w = self.wrist
         for j in range(3):

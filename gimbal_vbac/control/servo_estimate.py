@@ -284,6 +284,9 @@ class ServoEstimate:
         if self._any_second_order:
             so = self._second_order_phis(h)
         else:
+            if tau0 == tau1 == tau2:                  # one first-order lag (the config's)
+                phi = (math.exp(-h / tau0) if tau0 > 0 else 0.0, 0.0, 0.0, 0.0)
+                return (phi, phi, phi)
             so = (None, None, None)
         return (so[0] or (math.exp(-h / tau0) if tau0 > 0 else 0.0, 0.0, 0.0, 0.0),
                 so[1] or (math.exp(-h / tau1) if tau1 > 0 else 0.0, 0.0, 0.0, 0.0),
