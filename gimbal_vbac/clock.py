@@ -22,6 +22,11 @@ class Clock(Protocol):
     async def sleep(self, seconds: float) -> None:
         ...
 
+    async def pause(self, seconds: float) -> None:
+        """Wait ``seconds`` in the middle of the caller's own work (the controller holding a
+        setpoint back a millisecond, ServoEstimate.write_holdoff_s)."""
+        ...
+
 
 class MonotonicClock:
     """time.monotonic(), the time base of V4L2 capture stamps."""
@@ -32,9 +37,13 @@ class MonotonicClock:
     async def sleep(self, seconds: float) -> None:
         await asyncio.sleep(seconds)
 
+    async def pause(self, seconds: float) -> None:
+        await asyncio.sleep(seconds)
+
 
 class VirtualClock:
-    """Virtual time, advanced only by the simulator harness with :meth:`set`.
+    """Virtual time, advanced by the simulator harness with :meth:`set` (and by the caller's
+    own :meth:`pause`).
 
     ``sleep`` waits until the harness has moved the clock past the deadline, so timers
     (heartbeats, status polls, back-off) fire at the same virtual times in every run:
@@ -63,6 +72,15 @@ class VirtualClock:
         while self._waiters and self._waiters[0][2].done():
             heapq.heappop(self._waiters)
         return self._waiters[0][0] if self._waiters else math.inf
+
+    async def pause(self, seconds: float) -> None:
+        """The caller's own time passing, as the harness's processing time does: virtual time
+        moves on by ``seconds`` at once (timers due meanwhile fire; the simulated world runs
+        on lazily, when it next sees bytes or a frame). A ``sleep`` here would wait for the
+        harness, which waits for the caller: a deadlock."""
+        if seconds > 0:
+            self.set(self._t + seconds)
+        await asyncio.sleep(0)
 
     async def sleep(self, seconds: float) -> None:
         if seconds <= 0:

@@ -285,6 +285,12 @@ class FeedForwardConfig:
                                    ge=0, le=0.1)
     servo_lag_s: float = opt(0.02, "First-order lag of the servos, led by the feed-forward.",
                              unit="s", ge=0, le=1)
+    write_margin_s: float = opt(0.0015, "Once the firmware clock is synchronised, a setpoint "
+                                        "that would reach the firmware within this long of "
+                                        "the instant it computes a pulse waits until this "
+                                        "long after it, so the host knows which pulse it "
+                                        "makes (docs/control.md, 'Where the servos are'); "
+                                        "0 = write at once.", unit="s", ge=0, le=0.005)
     estimate_timing: bool = opt(True, "Estimate the camera latency and the servo lag online "
                                       "from the tracking residual, starting from the values "
                                       "above (docs/control.md).")

@@ -124,6 +124,28 @@ class ServoEstimate:
     def clear_period_grid(self) -> None:
         self._grid = None
 
+    def write_holdoff_s(self, t_write_s: float, margin_s: float) -> float:
+        """How long to wait before writing a setpoint at ``t_write_s`` so that it reaches the
+        firmware (``transport_s`` later) at least ``margin_s`` away from the instant the
+        firmware computes a pulse (``lead_s`` before a period starts); 0 without the period
+        grid. Why: a setpoint that arrives within the transport's jitter and the clock sync's
+        error of that instant makes this pulse or the next one, and the model cannot know
+        which -- a whole period of timing error for that pulse (measured: 0.5 ms of
+        transport unmodelled put spikes of 0.7 deg into the servo estimate on one frame
+        phase in nine, and the timing estimate settled on a wrong model). Waiting past the
+        instant makes it the next pulse for certain; on average 2 margin / period of the
+        setpoints wait, each less than 2 margin."""
+        if self._grid is None or margin_s <= 0:
+            return 0.0
+        t0, period = self._grid
+        arrival = t_write_s + self.transport_s
+        # the compute instant nearest the arrival
+        k = round((arrival + self.lead_s - t0) / period)
+        t_compute = t0 + k * period - self.lead_s
+        if abs(arrival - t_compute) >= margin_s:
+            return 0.0
+        return t_compute + margin_s - arrival
+
     def set_joints(self, joints) -> None:
         """Each servo's response and own delay: three :class:`JointResponse`."""
         joints = tuple(joints)

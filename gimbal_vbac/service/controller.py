@@ -297,7 +297,7 @@ class Controller:
                 self._apply_commands()
                 if frame is None:
                     continue
-                self._process(frame)
+                await self._process(frame)
                 await asyncio.sleep(0)      # let the link write and the socket publish
         finally:
             await self._shutdown()
@@ -536,7 +536,7 @@ class Controller:
 
     # ------------------------------------------------------------------ per frame
 
-    def _process(self, frame: Frame) -> None:
+    async def _process(self, frame: Frame) -> None:
         t_start = self.clock.now()
         w0 = time.perf_counter()
         st = self.stats
@@ -579,7 +579,12 @@ class Controller:
 
         sent = False
         if self.state is not State.FAULT and self.link is not None and self._link_ready:
-            sent = self.link.send_joint_targets(out.q_cmd_rad, out.q_rate_rad_s)
+            hold = self.core.servo.write_holdoff_s(self.clock.now(),
+                                                   self.cfg.control.feedforward.write_margin_s)
+            if hold > 0:
+                await self.clock.pause(hold)        # (< 2 write_margin_s: ServoEstimate)
+            if self.link is not None and self._link_ready:      # (still, after the wait)
+                sent = self.link.send_joint_targets(out.q_cmd_rad, out.q_rate_rad_s)
         t_write = self.clock.now()
         if sent:
             self.core.commanded(t_write)

@@ -449,3 +449,20 @@ def test_the_core_sends_the_horn_half_the_play_ahead():
     out = plain.commit_floats((home + 0.01).tolist(), [0.0] * 3, [0.0] * 3, [False] * 3,
                               1.0, 0.0, 0.0)
     np.testing.assert_array_equal(out.q_cmd_rad, home + 0.01)
+
+
+def test_write_holdoff_keeps_arrivals_off_the_firmwares_compute_instant():
+    """Periods start at 0 + k 20 ms, the firmware computes each pulse 1 ms before (19, 39 ms,
+    ...), a write reaches it 0.5 ms later: a setpoint arriving within 0.8 ms of a compute
+    instant waits until 0.8 ms after it; others go at once; without the grid nothing waits."""
+    m = ServoEstimate(np.zeros(3), 0.0, delay_s=0.01, lag_s=0.02)
+    assert m.write_holdoff_s(0.0183, 0.0008) == 0.0
+    m.set_period_grid(0.0, 0.020, 0.0005)
+    cases = {0.0175: 0.0, 0.0183: 0.0010, 0.0190: 0.0003, 0.0192: 0.0001, 0.0193: 0.0,
+             0.0379: 0.0014, 0.0400: 0.0, 0.0171: 0.0, 0.0178: 0.0015}
+    for t_write, hold in cases.items():
+        assert m.write_holdoff_s(t_write, 0.0008) == pytest.approx(hold, abs=1e-12), t_write
+        arrival = t_write + hold + 0.0005
+        nearest = round((arrival + 0.001) / 0.02) * 0.02 - 0.001
+        assert abs(arrival - nearest) >= 0.0008 - 1e-12
+    assert m.write_holdoff_s(0.0183, 0.0) == 0.0

@@ -200,7 +200,10 @@ def test_home_command_slews_at_home_speed_then_acquires():
     ts = np.array([t_home - 1 / FPS] + [t for t, _ in moves])
     qs = np.array([start] + [q for _, q in moves])
     steps = np.abs(np.diff(qs, axis=0))
-    assert np.all(steps <= HOME_SPEED_RAD_S * np.diff(ts)[:, None] + 1e-9)
+    # (per frame period; a write may wait up to 2 write_margin_s off the firmware's compute
+    # instant, ServoEstimate.write_holdoff_s, which moves the write stamps, not the steps)
+    slack = 2 * ctl.cfg.control.feedforward.write_margin_s
+    assert np.all(steps <= HOME_SPEED_RAD_S * (np.diff(ts)[:, None] + slack) + 1e-9)
     dist = np.abs(qs - Q_HOME).max(1)
     assert np.all(np.diff(dist) < 0)                       # always towards home
     # at the home speed, not slower: 20 deg at 90 deg/s and 45 frames/s are 10 frames
