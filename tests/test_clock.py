@@ -35,3 +35,25 @@ async def test_monotonic_clock_sleeps():
     t0 = c.now()
     await c.sleep(0.01)
     assert c.now() - t0 >= 0.009
+
+
+def test_virtual_pause_moves_time_on_and_fires_the_timers_due():
+    """A pause is the caller's own time passing (the controller holding a setpoint back): the
+    virtual clock moves on at once -- a sleep would wait for the harness, which waits for the
+    caller -- and a timer due meanwhile fires."""
+    async def main():
+        clock = VirtualClock(1.0)
+        fired = []
+
+        async def timer():
+            await clock.sleep(0.001)
+            fired.append(clock.now())
+        task = asyncio.ensure_future(timer())
+        await asyncio.sleep(0)
+        await clock.pause(0.0015)
+        assert clock.now() == pytest.approx(1.0015)
+        await task
+        assert fired == [pytest.approx(1.0015)]
+        await clock.pause(0.0)
+        assert clock.now() == pytest.approx(1.0015)
+    asyncio.run(main())
