@@ -12,7 +12,7 @@ import math
 from dataclasses import dataclass
 from typing import Optional
 
-from .servo_estimate import JointResponse
+from .servo_estimate import JointResponse, exact_mean
 
 
 @dataclass(frozen=True)
@@ -39,10 +39,10 @@ class TimingModel:
     def per_joint(cls, latency_s: float, joints) -> "TimingModel":
         """One response per servo (three JointResponse); the scalar fields their means."""
         joints = tuple(joints)
-        lag = sum(j.equivalent_lag_s for j in joints) / 3.0
         fn = [j.natural_hz for j in joints if j.natural_hz]
-        return cls(float(latency_s), lag, sum(fn) / len(fn) if fn else None,
-                   sum(j.damping for j in joints) / 3.0, joints)
+        return cls(float(latency_s), exact_mean([j.equivalent_lag_s for j in joints]),
+                   exact_mean(fn) if fn else None, exact_mean([j.damping for j in joints]),
+                   joints)
 
     def responses(self) -> tuple:
         """The three JointResponse the servo model runs."""

@@ -31,7 +31,7 @@ from typing import Optional
 
 import numpy as np
 
-from .servo_estimate import JointResponse
+from .servo_estimate import JointResponse, exact_mean
 
 __all__ = ["LoopEstimator", "LoopEstimate", "RESIDUAL_FIR"]
 
@@ -111,7 +111,7 @@ class LoopEstimator:
 
     @property
     def latency_s(self) -> float:
-        return _mean(self.delays_s)
+        return exact_mean(self.delays_s)
 
     @latency_s.setter
     def latency_s(self, value: float) -> None:
@@ -119,7 +119,7 @@ class LoopEstimator:
 
     @property
     def lag_s(self) -> float:
-        return _mean(self.lags_s)
+        return exact_mean(self.lags_s)
 
     @lag_s.setter
     def lag_s(self, value: float) -> None:
@@ -260,7 +260,7 @@ class LoopEstimator:
             moved = True
         # converged: the three joints' estimates together explain the motion as well as the
         # best candidates (summed, as one joint's residual alone flickers around the threshold)
-        self.score = _mean(curs)
+        self.score = exact_mean(curs)
         best = sum(bests)
         self.contrast = (sum(curs) - best) / best if best > 0 else 0.0
         self.converged = self.contrast <= self.MIN_IMPROVEMENT
@@ -274,7 +274,7 @@ class LoopEstimator:
         (None: first order, ``lag_s``)."""
         if not self.second_order:
             return None
-        return _mean([self.joint_natural_hz(j) for j in range(3) if self.orders[j]])
+        return exact_mean([self.joint_natural_hz(j) for j in range(3) if self.orders[j]])
 
     def scores(self, grid: tuple[float, float], latencies_s: np.ndarray, lags_s: np.ndarray,
                lead_s: float = 0.001) -> Optional[np.ndarray]:
@@ -354,12 +354,6 @@ class LoopEstimator:
         rms = np.sqrt(np.mean(resid * resid, axis=2))                 # (2K, J, dim)
         out = rms.reshape(2, n_lag, -1, dim).transpose(2, 1, 0, 3)    # (J, K, 2, dim)
         return out if joint is None else out[..., 0]
-
-
-def _mean(values) -> float:
-    """The mean, exactly the value when all are equal."""
-    first = values[0]
-    return first if all(v == first for v in values) else sum(values) / len(values)
 
 
 def _held(x):

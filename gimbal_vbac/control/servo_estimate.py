@@ -15,7 +15,7 @@ from typing import Optional
 
 import numpy as np
 
-__all__ = ["ServoEstimate", "JointResponse", "second_order_transition"]
+__all__ = ["ServoEstimate", "JointResponse", "second_order_transition", "exact_mean"]
 
 
 @dataclass(frozen=True)
@@ -65,7 +65,7 @@ def second_order_transition(wn: float, zeta: float, h: float) -> tuple[float, fl
             (l1 * e1 - l2 * e2) / d)
 
 
-def _mean3(values) -> float:
+def exact_mean(values) -> float:
     """The mean, exactly the value when all are equal (sum / n is not, in floating point)."""
     first = values[0]
     return first if all(v == first for v in values) else sum(values) / len(values)
@@ -177,7 +177,7 @@ class ServoEstimate:
     @property
     def lag_s(self) -> float:
         """The first-order lag (s), the mean over the joints (setting it sets all three)."""
-        return _mean3(self._tau)
+        return exact_mean(self._tau)
 
     @lag_s.setter
     def lag_s(self, value: float) -> None:
@@ -187,17 +187,17 @@ class ServoEstimate:
     def natural_hz(self) -> float | None:
         """The second-order joints' mean natural frequency (Hz); None when all are first order."""
         f = [j.natural_hz for j in self.joints if j.natural_hz]
-        return _mean3(f) if f else None
+        return exact_mean(f) if f else None
 
     @property
     def damping(self) -> float:
-        return _mean3([j.damping for j in self.joints])
+        return exact_mean([j.damping for j in self.joints])
 
     @property
     def equivalent_lag_s(self) -> float:
         """The responses' small-signal lag (2 zeta / wn when second-order), mean over the
         joints."""
-        return _mean3(self.equivalent_lags_s)
+        return exact_mean(self.equivalent_lags_s)
 
     @property
     def period_grid(self) -> tuple[float, float] | None:
