@@ -281,7 +281,7 @@ class FeedforwardLaw:
             return True
         if not est.converged:
             return False
-        if est.natural_hz is not None:
+        if any(est.orders):             # a resonant servo on any joint: the full level rings
             return False
         cfg = self.config_model
         return all(1.0 / self.FULL_BAND <= a / b <= self.FULL_BAND
