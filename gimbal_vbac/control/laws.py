@@ -113,6 +113,9 @@ class FeedforwardLaw:
         self.guard_enabled = ff.guard
         self.estimator = LoopEstimator(ff.camera_latency_s, ff.servo_lag_s)
         self.config_model = TimingModel.of(ff)
+        # the timing the config section states (set_params compares the operator's new one
+        # with it; a plant file's per-servo model replaces config_model, not this)
+        self._ff_model = self.config_model
         self.guard = TrialGuard(self.START_LEVEL if ff.guard else self.FULL, self.config_model)
         self.guard_events: list[tuple[float, str, str, str]] = []   # (t, from, to, why)
         self.guard_event_count = 0
@@ -136,9 +139,9 @@ class FeedforwardLaw:
         self.estimate_timing = ff.estimate_timing
         was_enabled, self.guard_enabled = self.guard_enabled, ff.guard
         model = TimingModel.of(ff)
-        if model == self.config_model and ff.guard == was_enabled:
+        if model == self._ff_model and ff.guard == was_enabled:
             return        # gains or the filter only: the guard's arm and its history stay
-        self.config_model = model
+        self.config_model = self._ff_model = model
         self.estimator.latency_s, self.estimator.lag_s = ff.camera_latency_s, ff.servo_lag_s
         self.estimator.second_order = ff.servo_natural_hz is not None
         if not ff.guard:

@@ -201,3 +201,27 @@ def test_live_tuning_keeps_what_the_guard_has_learned():
     assert law.level == FeedforwardLaw.FULL
     law.set_params(dataclasses.replace(ff, servo_lag_s=0.03, guard=True))
     assert law.level == FeedforwardLaw.START_LEVEL and not law.guard.diverged
+
+
+def test_live_tuning_keeps_a_plant_files_per_servo_model():
+    """With a plant file's per-servo model running (set_timing_model), a gain change leaves
+    the model and the guard as they are (it rebuilt both from the config's one-response
+    model: the per-servo fit and its play were lost on every gain change)."""
+    import dataclasses
+
+    from gimbal_vbac.config import SIM_CONFIG, load_config
+    from gimbal_vbac.control.laws import FeedforwardLaw
+    from gimbal_vbac.control.servo_estimate import JointResponse
+
+    cfg = load_config(SIM_CONFIG)
+    ff = cfg.control.feedforward
+    law = FeedforwardLaw(cfg)
+    model = TimingModel.per_joint(0.03, (JointResponse(0.02, 9.0, 0.6, 0.001, 0.005),
+                                         JointResponse(0.025), JointResponse(0.02, 12.0)))
+    law.set_timing_model(model)
+    guard = law.guard
+    law.set_params(dataclasses.replace(ff, correction_gain=25.0))
+    assert law.guard is guard and law.config_model == model and law.correction_gain == 25.0
+    # a new timing from the operator replaces it
+    law.set_params(dataclasses.replace(ff, servo_lag_s=0.03))
+    assert law.config_model == TimingModel(ff.camera_latency_s, 0.03) and law.guard is not guard
