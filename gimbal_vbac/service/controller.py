@@ -798,9 +798,13 @@ class Controller:
         its disturbance fit until the next mode starts)."""
         ff = dataclasses.replace(self.cfg.control.feedforward, **args)
         self.cfg = self.modes.cfg = replace_in(self.cfg, "control.feedforward", ff)
-        self.core.camera_latency_s = ff.camera_latency_s
-        self.core.servo.delay_s, self.core.servo.lag_s = ff.actuation_delay_s, ff.servo_lag_s
-        self.core.servo.set_response(ff.servo_natural_hz, ff.servo_damping)
+        self.core.servo.delay_s = ff.actuation_delay_s
+        if {"camera_latency_s", "servo_lag_s", "servo_natural_hz", "servo_damping"} & args.keys():
+            # a new timing from the operator (a gain alone must not replace a plant file's
+            # per-servo model with the section's one response)
+            self.core.camera_latency_s = ff.camera_latency_s
+            self.core.servo.lag_s = ff.servo_lag_s
+            self.core.servo.set_response(ff.servo_natural_hz, ff.servo_damping)
         if hasattr(self.core.law_impl, "set_params"):
             self.core.law_impl.set_params(ff)
         return CommandResult(True, "feedforward " + ", ".join(f"{k} {v:g}" for k, v in args.items()))

@@ -122,3 +122,42 @@ def test_jog_moves_one_joint_speed_limited_and_releases_the_lock():
     assert rate.max() <= 90.0 + 1.0                         # at the homing speed limit
     from gimbal_vbac.service.controller import STATE_NAMES
     assert STATE_NAMES[state[-1]] == "IDLE"                 # the lock was released
+
+
+def test_a_gain_change_keeps_a_plant_files_per_servo_model(tmp_path):
+    """With control.plant_file the servo estimate runs each servo's own fit; a gain changed
+    live leaves it (the controller used to set the section's one response on every change)."""
+    import sys
+    from pathlib import Path
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "ident"))
+    from test_plant_file import plant, servo
+
+    from gimbal_vbac.config import replace_in
+    from gimbal_vbac.ident.plant_file import ServosFit, write_plant_file
+    p = tmp_path / "plant.yaml"
+    write_plant_file(p, plant(servos=ServosFit(yaw=servo(delay_s=0.0290), pitch=None,
+                                               roll=servo(natural_hz=12.0))))
+    joints: list = []
+
+    @asynccontextmanager
+    async def hook(controller):
+        async def go():
+            while controller.clock.now() < 1.0:
+                await asyncio.sleep(0.005)
+            joints.append(controller.core.servo.joints)
+            res = await controller.command(Command(CommandKind.SET_FEEDFORWARD,
+                                                   {"correction_gain": 30.0}))
+            joints.append((res, controller.core.servo.joints, controller.core.law_impl))
+        task = asyncio.get_running_loop().create_task(go())
+        try:
+            yield
+        finally:
+            task.cancel()
+    cfg = replace_in(sim_config(load_config(SIM_CONFIG), duration_s=1.5, seed=1),
+                     "control.plant_file", str(p))
+    asyncio.run(simulate(cfg, recorder=Recorder(), server=hook))
+    before, (res, after, law) = joints
+    assert res.ok and law.correction_gain == 30.0
+    assert before[0].delay_s != 0.0 and before[0].backlash_rad > 0      # the per-servo fit
+    assert after == before and law.guard.arm.model == law.config_model
+    assert law.config_model.joints == before
