@@ -260,9 +260,12 @@ async def run_case(name: str, config: Path, port: int, token: str, max_clients: 
     report = workdir / f"{name}.json"
     stderr_path = workdir / f"{name}.stderr"
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    profile = workdir / f"{name}.loop.json"
+    runner = ([str(ROOT / "tools" / "loop_profile.py"), str(profile), "--stall-ms",
+               f"{args.profile_stall_ms:g}"] if args.profile else [])
     with open(stderr_path, "wb") as err:
         proc = subprocess.Popen(
-            [sys.executable, "-m", "gimbal_vbac", "sim", "--realtime", "--quiet",
+            [sys.executable, *runner, "-m", "gimbal_vbac", "sim", "--realtime", "--quiet",
              "--duration", "600", "--config", str(config), "--socket", sock,
              "--report", str(report)],
             stdout=subprocess.DEVNULL, stderr=err, env=env, cwd=ROOT)
@@ -320,6 +323,8 @@ async def run_case(name: str, config: Path, port: int, token: str, max_clients: 
     else:
         result["loop_stall_max_ms"] = result["loop_stall_p99_ms"] = None
         result["error"] = f"no report (exit {proc.returncode}): {text.strip()[-300:]}"
+    if args.profile and profile.is_file():
+        result["profile"] = json.loads(profile.read_text())
     return result
 
 
@@ -359,6 +364,28 @@ def line_for(r: dict) -> str:
             + (f"; {counts}" if counts else "") + (f"; {r['error']}" if r.get("error") else ""))
 
 
+def profile_lines(r: dict) -> list[str]:
+    """--profile: the case's longest callbacks and how its worst stalls were spent."""
+    prof = r.get("profile")
+    if not prof:
+        return []
+    out = ["    longest callbacks: " + "; ".join(
+        f"{c['callback']} {c['max_ms']:.1f} ms (x{c['count']}, cpu {c['cpu_ms']:.0f} ms total)"
+        for c in prof["callbacks"][:4])]
+    out.append("    gc: " + "; ".join(f"gen {g['generation']} x{g['count']} max {g['max_ms']:.1f} ms"
+                                      for g in prof.get("gc", [])))
+    stalls = sorted(prof["stalls"], key=lambda st: -st["late_ms"])
+    out.append(f"    {len(stalls)} ticks over {prof['stall_ms']:g} ms late; the worst:")
+    for st in stalls[:3]:
+        top = ", ".join(f"{n} {w:.1f}/{c:.1f}" for n, w, c in st["longest"][:3])
+        out.append(f"      {st['late_ms']:.1f} ms at {st['t_s']:.1f} s: {st['callbacks']} "
+                   f"callbacks {st['callbacks_ms']:.1f} ms (cpu {st['callbacks_cpu_ms']:.1f}), "
+                   f"select past due {st['select_late_ms']:.1f}, other {st['other_ms']:.1f}; "
+                   f"gc {st.get('gc_ms', 0):.1f} (gen {st.get('gc_generations')}); "
+                   f"longest (wall/cpu ms): {top}")
+    return out
+
+
 async def main_async(args) -> int:
     cfg = load_config_or_exit(args.config)
     cases = ["none"] + [c for c in ATTACKS if c in args.only]
@@ -375,10 +402,15 @@ async def main_async(args) -> int:
             r = await run_case(name, config, port, token, cfg.telemetry.max_clients, args, work)
             results.append(r)
             print(line_for(r), flush=True)
+            for line in profile_lines(r):
+                print(line, flush=True)
             if args.logs:
                 Path(args.logs).mkdir(parents=True, exist_ok=True)
                 (Path(args.logs) / f"{name}.stderr").write_bytes(
                     (work / f"{name}.stderr").read_bytes())
+                if r.get("profile"):
+                    (Path(args.logs) / f"{name}.loop.json").write_text(
+                        json.dumps(r["profile"], indent=1))
     attacks = [r for r in results if r["case"] != "none"]
     stalls = [r["loop_stall_max_ms"] for r in attacks if r["loop_stall_max_ms"] is not None]
     missing = [r["case"] for r in attacks if r["loop_stall_max_ms"] is None]
@@ -414,7 +446,13 @@ def main(argv: list[str] | None = None) -> int:
                     help="time after the lock before the attack starts, s")
     ap.add_argument("--only", type=_attack_list, default=list(ATTACKS), metavar="A,B",
                     help=f"attacks to run (default all: {','.join(ATTACKS)})")
-    ap.add_argument("--logs", metavar="DIR", help="keep each run's stderr as DIR/CASE.stderr")
+    ap.add_argument("--logs", metavar="DIR", help="keep each run's stderr as DIR/CASE.stderr "
+                                                  "(and with --profile DIR/CASE.loop.json)")
+    ap.add_argument("--profile", action="store_true",
+                    help="time every event-loop callback of the controller (tools/loop_profile.py) "
+                         "and print where its stalls went: our callbacks or the machine")
+    ap.add_argument("--profile-stall-ms", type=positive_float, default=10.0, metavar="MS",
+                    help="with --profile: explain the ticks later than this (default 10 ms)")
     args = ap.parse_args(argv)
     if args.attack_s > 60 or args.settle_s > 60 or args.warmup_s > 60:
         ap.error("--attack-s/--settle-s/--warmup-s: expected at most 60 s each")

@@ -35,6 +35,12 @@ ROOT = Path(__file__).resolve().parents[2]
      "argument --only: expected a comma-separated list of flood, blank_lines"),
     ("bench_socket_abuse.py", ["--attack-s", "600"],
      "--attack-s/--settle-s/--warmup-s: expected at most 60 s each"),
+    ("bench_socket_abuse.py", ["--profile-stall-ms", "-1"],
+     "argument --profile-stall-ms: expected a number > 0, got '-1'"),
+    ("loop_profile.py", ["out.json", "--stall-ms", "x", "-m", "json.tool"],
+     "loop_profile.py: --stall-ms: expected a number of milliseconds > 0, got 'x'"),
+    ("loop_profile.py", ["out.json"],
+     "loop_profile.py: expected OUT.json [--stall-ms MS] -m MODULE [ARGS...]"),
     ("bench_robustness.py", ["--plants", "0"], "argument --plants: expected a positive integer, "
                                                "got '0'"),
     ("bench_robustness.py", ["--no-identified", "--duration", "x"],
