@@ -22,7 +22,13 @@ tools/bench_socket_abuse.py, docs/performance.md):
   between them, and when it has not said hello within ``HELLO_TIMEOUT_S``;
 * the Unix socket (the operator, in the socket's group) and the TCP listener have separate
   pools of ``max_clients`` each, so TCP clients can never lock the UI out; a connection whose
-  peer has already gone (EOF waiting in the kernel) does not count against the limit.
+  peer has already gone (EOF waiting in the kernel) does not count against the limit;
+* a connection costs the loop a bounded amount of work whatever the rate of connects: each
+  listener accepts at most ``ACCEPT_PER_WAKE`` connections per iteration of the loop (the
+  rest wait in the kernel's queue of ``LISTEN_BACKLOG``, not refused), a full pool is swept
+  of dead peers with one ``poll()`` of at most ``max_clients`` descriptors, the hello deadlines
+  are one queue with one timer, and refusals and drops are logged as a summary at most every
+  ``LOG_SUMMARY_S``, never a line per connection.
 
 The server never waits for a client: output goes into the transport's buffer and a client whose
 unsent output exceeds ``telemetry.client_buffer_bytes`` (it does not read) is dropped. Telemetry
@@ -33,12 +39,14 @@ rates, so the control loop does no per-client work at all.
 from __future__ import annotations
 
 import asyncio
+import collections
 import dataclasses
 import grp
 import hmac
 import logging
 import os
 import select
+import socket
 import stat
 import time
 from dataclasses import dataclass
@@ -85,6 +93,26 @@ _COMPACT_BYTES = 65536
 LIVE_PROBE_TIMEOUT_S = 0.5
 # Idle wake-up of the pump when no client is subscribed (it is also woken by every subscribe).
 PUMP_IDLE_S = 1.0
+# Connections one listener accepts per iteration of the event loop. asyncio's own server
+# accepts up to its listen backlog (100) in one callback, and each of those connections then
+# costs ~10 callbacks (~0.15 ms of CPU) in the next iterations: a burst of rapid connects held
+# the loop 24-51 ms (docs/performance.md section 7). Four keep a burst's work under ~1 ms per
+# iteration; the listener stays readable, so the rest are taken on the next iterations (the
+# loop runs hundreds a second: over 1000 connects/s).
+ACCEPT_PER_WAKE = 4
+# The kernel's queue of connections not yet accepted: clients beyond the per-iteration accepts
+# wait there instead of being refused (on the Unix socket a full queue fails the connect).
+# Capped by net.core.somaxconn (4096 on current kernels).
+LISTEN_BACKLOG = 1024
+# After accept() fails (out of file descriptors: EMFILE, ENFILE, ENOBUFS) the listener rests
+# this long before it tries again, as asyncio's own server does (trying again at once would
+# fail at once: a busy loop, since the listener stays readable).
+ACCEPT_RETRY_S = 1.0
+# Refusals and drops are logged once, then counted and summed up in one line at most this
+# often: a storm of connects must not cost a log line (a write to the journal) each.
+LOG_SUMMARY_S = 10.0
+# Hello deadlines looked at per timer callback; the rest on the next iteration (call_soon).
+HELLO_SWEEP_MAX = 256
 
 
 class ControlSocketError(Exception):
@@ -95,13 +123,20 @@ class ControlSocketError(Exception):
 class ServerStats:
     """Counters of a :class:`ControlServer`, for tests and for the timing-isolation measurement."""
 
-    connections: int = 0          # accepted connections, total
+    connections: int = 0          # connections admitted to a pool, total
+    accepted: int = 0             # accept()ed connections (admitted or refused)
+    accept_wakes: int = 0         # accept callbacks that took at least one connection
+    accept_burst_max: int = 0     # most connections accepted in one callback
+    accept_errors: int = 0        # accept() failures (out of descriptors: the listener rests)
     rejected_full: int = 0        # refused because max_clients of their pool were connected
     dropped_slow: int = 0         # dropped because their unsent output exceeded the limit
     auth_failures: int = 0        # dropped for a missing or failed hello (TCP: the token)
     hello_timeouts: int = 0       # dropped for not saying hello within HELLO_TIMEOUT_S
     dropped_malformed: int = 0    # dropped after MALFORMED_MAX / ERRORS_IN_A_ROW_MAX
     dead_swept: int = 0           # connections found closed by their peer when a pool was full
+    sweeps: int = 0               # sweeps of a full pool (one poll() each)
+    sweep_fds: int = 0            # descriptors polled by those sweeps, total
+    log_lines: int = 0            # lines logged about refusals and drops (summaries included)
     errors_sent: int = 0          # error replies
     lines_too_long: int = 0       # request lines over max_line_bytes (the client is dropped)
     commands: int = 0             # commands passed to the controller
@@ -134,7 +169,7 @@ class ClientConnection(asyncio.Protocol):
         self.malformed = 0
         self.errors_in_a_row = 0
         self.peer = "tcp" if tcp else "unix"
-        self._deadline: asyncio.TimerHandle | None = None
+        self._linger: asyncio.TimerHandle | None = None   # the abort after CLOSE_LINGER_S
         self.budget_s = WORK_BURST_S          # the token bucket of WORK_SHARE
         self.budget_t = time.perf_counter()
         self.throttled = 0                    # times the worker slept for its budget
@@ -145,20 +180,22 @@ class ClientConnection(asyncio.Protocol):
         assert isinstance(transport, asyncio.Transport)
         self.transport = transport
         srv = self.server
-        if srv.pool_size(self.tcp) >= srv.cfg.max_clients:
+        pool = srv._pools[self.tcp]
+        if len(pool) >= srv.cfg.max_clients:
             srv.sweep_dead(self.tcp)
-        if srv.pool_size(self.tcp) >= srv.cfg.max_clients:
+        if len(pool) >= srv.cfg.max_clients:
             srv.stats.rejected_full += 1
+            srv.note("refused (too many clients)", self.peer)
             self.send_error(None, f"too many clients (max_clients = {srv.cfg.max_clients}); "
                                   f"closing")
             self.closed = True
-            _shut(transport)
+            self._shut()
             return
         srv.stats.connections += 1
         srv._conns.add(self)
-        loop = asyncio.get_running_loop()
-        self._deadline = loop.call_later(HELLO_TIMEOUT_S, self._hello_timeout)
-        self.worker = loop.create_task(self._work())
+        pool.add(self)
+        srv._await_hello(self)
+        self.worker = asyncio.get_running_loop().create_task(self._work())
 
     def data_received(self, data: bytes) -> None:
         # O(len(data)): no parsing here. The worker takes the lines in bounded slices.
@@ -176,6 +213,9 @@ class ClientConnection(asyncio.Protocol):
 
     def connection_lost(self, exc: Exception | None) -> None:
         self._forget()
+        if self._linger is not None:      # closed in time: no abort to run later
+            self._linger.cancel()
+            self._linger = None
         if self.worker is not None:
             self.worker.cancel()
 
@@ -267,10 +307,7 @@ class ClientConnection(asyncio.Protocol):
                                         "closing", req_id)
                 self._drop_unintroduced()
                 return
-            self.said_hello = True
-            if self._deadline is not None:
-                self._deadline.cancel()
-                self._deadline = None
+            self.said_hello = True        # its entry in the hello queue is skipped
         self.errors_in_a_row = 0
         if isinstance(req, HelloRequest):
             self.client_name = req.client
@@ -318,6 +355,7 @@ class ClientConnection(asyncio.Protocol):
         self.malformed += malformed
         if self.malformed >= MALFORMED_MAX or self.errors_in_a_row >= ERRORS_IN_A_ROW_MAX:
             self.server.stats.dropped_malformed += 1
+            self.server.note("dropped (malformed requests)", self.peer)
             what = (f"{self.malformed} lines that are not a JSON object"
                     if self.malformed >= MALFORMED_MAX
                     else f"{self.errors_in_a_row} errors in a row")
@@ -326,17 +364,21 @@ class ClientConnection(asyncio.Protocol):
 
     def _drop_unintroduced(self) -> None:
         self.server.stats.auth_failures += 1
+        self.server.note("dropped (no valid hello" + (" with the token)" if self.tcp else ")"),
+                         self.peer)
         self.close()
 
-    def _hello_timeout(self) -> None:
-        self._deadline = None
+    def hello_timeout(self) -> None:
+        """The hello deadline passed (called by the server's hello queue)."""
         if not self.said_hello and not self.closed:
             self.server.stats.hello_timeouts += 1
+            self.server.note("dropped (no hello within the timeout)", self.peer)
             self.send_error(None, f"no hello within {HELLO_TIMEOUT_S:g} s; closing")
             self.close()
 
     def _too_long(self) -> None:
         self.server.stats.lines_too_long += 1
+        self.server.note("dropped (line too long)", self.peer)
         self.send_error(None, f"line longer than {self.server.cfg.max_line_bytes} bytes; "
                               f"closing")
         self.close()
@@ -357,35 +399,27 @@ class ClientConnection(asyncio.Protocol):
         t.write(data)
         if t.get_write_buffer_size() > self.server.cfg.client_buffer_bytes:
             self.server.stats.dropped_slow += 1
-            log.warning("control socket: dropping %s client %r: %d bytes unread", self.peer,
-                        self.client_name, t.get_write_buffer_size())
+            self.server.note(f"dropped (not reading: {t.get_write_buffer_size()} bytes unread, "
+                             f"client {self.client_name!r})", self.peer, logging.WARNING)
             self._forget()
             t.abort()
 
-    def peer_gone(self) -> bool:
-        """True when the peer has closed its side or reset the connection, even with its
-        last request still unread in the kernel (POLLRDHUP, Linux), before the loop has seen
-        the EOF."""
+    def fileno(self) -> int | None:
+        """The connection's descriptor while it is open (for the server's sweep)."""
         t = self.transport
         if t is None or self.closed or t.is_closing():
-            return True
+            return None
         tsock = t.get_extra_info("socket")
-        if tsock is None:
-            return False
-        p = select.poll()
-        p.register(tsock.fileno(), _GONE_EVENTS)
-        return any(ev & _GONE_EVENTS for _, ev in p.poll(0))
+        return None if tsock is None else tsock.fileno()
 
     def _forget(self) -> None:
         """Stop everything of this client: no more reading, parsing, telemetry."""
         self.closed = True
         self.server._conns.discard(self)
+        self.server._pools[self.tcp].discard(self)
         self.buf = bytearray()
         self.pos = self.scan = 0
         self.data_ready.set()             # the worker wakes up and ends
-        if self._deadline is not None:
-            self._deadline.cancel()
-            self._deadline = None
 
     def close(self) -> None:
         t = self.transport
@@ -394,7 +428,25 @@ class ClientConnection(asyncio.Protocol):
             if self.paused:
                 self.paused = False
                 t.resume_reading()        # drain (and discard) while the last error goes out
-            _shut(t)
+            self._shut()
+
+    def _shut(self) -> None:
+        """Close the connection so that its last reply arrives: send what is queued and a
+        FIN (write_eof), keep reading and discarding (closing with unread input would reset
+        the connection, and the peer would lose the reply), and abort after CLOSE_LINGER_S
+        if the peer has not closed by then (a peer that closes in time cancels the abort)."""
+        t = self.transport
+        if t is None or t.is_closing():
+            return
+        if t.can_write_eof():
+            try:
+                t.write_eof()
+            except OSError:               # the peer is already gone (reset)
+                t.abort()
+                return
+            self._linger = asyncio.get_running_loop().call_later(CLOSE_LINGER_S, t.abort)
+        else:
+            t.close()
 
 
 # poll() events of a peer that is gone: it shut its writing side down (POLLRDHUP), hung up or
@@ -402,22 +454,13 @@ class ClientConnection(asyncio.Protocol):
 _GONE_EVENTS = getattr(select, "POLLRDHUP", 0) | select.POLLHUP | select.POLLERR
 
 
-def _shut(t: asyncio.Transport) -> None:
-    """Close a connection so that its last reply arrives: send what is queued and a FIN
-    (write_eof), keep reading and discarding (closing with unread input would reset the
-    connection, and the peer would lose the reply), and abort after CLOSE_LINGER_S if the
-    peer has not closed by then."""
-    if t.is_closing():
-        return
-    if t.can_write_eof():
-        try:
-            t.write_eof()
-        except OSError:                   # the peer is already gone (reset)
-            t.abort()
-            return
-        asyncio.get_running_loop().call_later(CLOSE_LINGER_S, t.abort)
-    else:
-        t.close()
+class _Listener:
+    """One listening socket served with :meth:`ControlServer._accept` as its reader."""
+
+    def __init__(self, sock: socket.socket, tcp: bool):
+        self.sock = sock
+        self.tcp = tcp
+        self.resting: asyncio.TimerHandle | None = None
 
 
 class ControlServer:
@@ -444,7 +487,20 @@ class ControlServer:
         self.path = Path(cfg.socket_path)
         self.tcp_port: int | None = None       # the bound TCP port, when listening
         self._conns: set[ClientConnection] = set()
-        self._servers: list[asyncio.AbstractServer] = []
+        # the two pools (False: the Unix socket's, True: TCP's), for O(1) admission
+        self._pools: dict[bool, set[ClientConnection]] = {False: set(), True: set()}
+        self._listeners: list[_Listener] = []
+        self._loop: asyncio.AbstractEventLoop | None = None
+        # connections waiting for their hello, in order of their deadline (all have the same
+        # timeout, so the order of connecting), and the one timer for the first of them
+        self._hello_queue: collections.deque[tuple[float, ClientConnection]] = \
+            collections.deque()
+        self._hello_timer: asyncio.Handle | None = None
+        # the rate-limited log of refusals and drops: what was counted since the last line
+        self._log_t = -float("inf")
+        self._log_counts: collections.Counter[str] = collections.Counter()
+        self._log_level = logging.INFO
+        self._log_timer: asyncio.TimerHandle | None = None
         self._pump: asyncio.Task | None = None
         self._wake = asyncio.Event()
         self._inode: int | None = None
@@ -456,17 +512,136 @@ class ControlServer:
 
     def pool_size(self, tcp: bool) -> int:
         """Clients of one pool: the Unix socket's (tcp False) or the TCP listener's."""
-        return sum(1 for c in self._conns if c.tcp == tcp)
+        return len(self._pools[tcp])
 
     def sweep_dead(self, tcp: bool) -> int:
         """Close the pool's connections whose peers have already gone (a client that
         connects and closes at once leaves its EOF for a later loop iteration); returns how
-        many. Called only when a pool is full, so rapid connects never see a false refusal."""
-        dead = [c for c in self._conns if c.tcp == tcp and c.peer_gone()]
+        many. Called only when a pool is full, so rapid connects never see a false refusal;
+        one ``poll()`` of the pool's (at most ``max_clients``) descriptors, POLLRDHUP telling
+        a peer that shut its side even with its last request still unread (Linux)."""
+        self.stats.sweeps += 1
+        by_fd: dict[int, ClientConnection] = {}
+        dead = []
+        for c in self._pools[tcp]:
+            fd = c.fileno()
+            if fd is None:
+                dead.append(c)
+            else:
+                by_fd[fd] = c
+        if by_fd:
+            p = select.poll()
+            for fd in by_fd:
+                p.register(fd, _GONE_EVENTS)
+            self.stats.sweep_fds += len(by_fd)
+            dead += [by_fd[fd] for fd, ev in p.poll(0) if ev & _GONE_EVENTS]
         for c in dead:
-            c.close()
+            if c.closed:                  # its transport is closing: only the pool forgets it
+                self._pools[tcp].discard(c)
+            else:
+                c.close()
         self.stats.dead_swept += len(dead)
         return len(dead)
+
+    # -- accepting ---------------------------------------------------------------------------
+    def _accept(self, lst: _Listener) -> None:
+        """The listener is readable: accept at most ACCEPT_PER_WAKE connections (the loop
+        calls this again on its next iteration while more wait in the kernel's queue)."""
+        loop = self._loop
+        assert loop is not None
+        n = 0
+        while n < ACCEPT_PER_WAKE:
+            try:
+                conn, _ = lst.sock.accept()
+            except (BlockingIOError, InterruptedError):
+                break
+            except ConnectionAbortedError:       # the peer reset it while it was queued
+                continue
+            except OSError as exc:        # out of descriptors (EMFILE, ...), or worse
+                self.stats.accept_errors += 1
+                self.note(f"accept failed ({exc.strerror or exc}); listener paused for "
+                          f"{ACCEPT_RETRY_S:g} s", "tcp" if lst.tcp else "unix", logging.ERROR)
+                loop.remove_reader(lst.sock.fileno())
+                lst.resting = loop.call_later(ACCEPT_RETRY_S, self._resume_accept, lst)
+                break
+            n += 1
+            conn.setblocking(False)
+            loop.create_task(self._connect(conn, lst.tcp))
+        if n:
+            self.stats.accepted += n
+            self.stats.accept_wakes += 1
+            self.stats.accept_burst_max = max(self.stats.accept_burst_max, n)
+
+    def _resume_accept(self, lst: _Listener) -> None:
+        lst.resting = None
+        if lst in self._listeners and self._loop is not None:
+            self._loop.add_reader(lst.sock.fileno(), self._accept, lst)
+
+    async def _connect(self, conn: socket.socket, tcp: bool) -> None:
+        """The transport and protocol of an accepted socket (asyncio's public way)."""
+        loop = self._loop
+        assert loop is not None
+        try:
+            await loop.connect_accepted_socket(lambda: ClientConnection(self, tcp), conn)
+        except OSError:                   # reset before the transport was set up
+            conn.close()
+
+    # -- hello deadlines ---------------------------------------------------------------------
+    def _await_hello(self, c: ClientConnection) -> None:
+        loop = self._loop
+        assert loop is not None
+        self._hello_queue.append((loop.time() + HELLO_TIMEOUT_S, c))
+        if self._hello_timer is None:
+            self._hello_timer = loop.call_at(self._hello_queue[0][0], self._hello_due)
+
+    def _hello_due(self) -> None:
+        """Drop the clients whose hello deadline passed; entries of clients that said hello
+        or are gone are skipped (O(1) each, at most HELLO_SWEEP_MAX per call)."""
+        self._hello_timer = None
+        loop = self._loop
+        if loop is None:
+            return
+        now = loop.time()
+        q = self._hello_queue
+        for _ in range(HELLO_SWEEP_MAX):
+            if not q or q[0][0] > now:
+                break
+            _, c = q.popleft()
+            c.hello_timeout()
+        else:
+            if q and q[0][0] <= now:
+                self._hello_timer = loop.call_soon(self._hello_due)
+                return
+        if q:
+            self._hello_timer = loop.call_at(q[0][0], self._hello_due)
+
+    # -- the log of refusals and drops -------------------------------------------------------
+    def note(self, what: str, peer: str, level: int = logging.INFO) -> None:
+        """Log a refusal or a drop: the first after a quiet LOG_SUMMARY_S at once, the rest
+        counted and summed up in one line LOG_SUMMARY_S after the last line."""
+        loop = self._loop
+        now = loop.time() if loop is not None else time.monotonic()
+        if now - self._log_t >= LOG_SUMMARY_S and not self._log_counts:
+            self._log_t = now
+            self.stats.log_lines += 1
+            log.log(level, "control socket: %s client %s", peer, what)
+            return
+        self._log_counts[f"{peer} {what}"] += 1
+        self._log_level = max(self._log_level, level)
+        if self._log_timer is None and loop is not None:
+            self._log_timer = loop.call_at(self._log_t + LOG_SUMMARY_S, self._log_summary)
+
+    def _log_summary(self) -> None:
+        self._log_timer = None
+        if not self._log_counts:
+            return
+        span = (self._loop.time() if self._loop is not None else time.monotonic()) - self._log_t
+        self._log_t += span
+        self.stats.log_lines += 1
+        log.log(self._log_level, "control socket, last %.0f s: %s", span,
+                ", ".join(f"{n} {what}" for what, n in sorted(self._log_counts.items())))
+        self._log_counts.clear()
+        self._log_level = logging.INFO
 
     async def __aenter__(self) -> "ControlServer":
         await self.start()
@@ -476,17 +651,25 @@ class ControlServer:
         await self.close()
 
     async def start(self) -> None:
-        loop = asyncio.get_running_loop()
+        loop = self._loop = asyncio.get_running_loop()
         gid = self._group_id()
         await self._clear_stale()
+        # Our own listening sockets and accept callback rather than loop.create_unix_server /
+        # create_server: asyncio's accepts a whole listen backlog per wake-up (see
+        # ACCEPT_PER_WAKE); everything after accept() is asyncio's (connect_accepted_socket).
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            srv = await loop.create_unix_server(lambda: ClientConnection(self, tcp=False),
-                                                str(self.path))
+            usock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            try:
+                usock.bind(str(self.path))
+                usock.listen(LISTEN_BACKLOG)
+            except OSError:
+                usock.close()
+                raise
         except OSError as exc:
             raise ControlSocketError(f"cannot listen on {self.path}: {exc.strerror or exc}") \
                 from None
-        self._servers.append(srv)
+        self._serve(usock, tcp=False)
         try:
             self._inode = os.stat(self.path).st_ino
             os.chmod(self.path, int(self.cfg.socket_mode, 8))
@@ -500,18 +683,31 @@ class ControlServer:
                                      f"group?)") from None
         if self.cfg.tcp_port:
             try:
-                tsrv = await loop.create_server(lambda: ClientConnection(self, tcp=True),
-                                                host="127.0.0.1", port=self.cfg.tcp_port)
+                tsock = socket.create_server(("127.0.0.1", self.cfg.tcp_port),
+                                             backlog=LISTEN_BACKLOG)
             except OSError as exc:
                 await self.close()
                 raise ControlSocketError(f"cannot listen on 127.0.0.1:{self.cfg.tcp_port}: "
                                          f"{exc.strerror or exc}") from None
-            self._servers.append(tsrv)
-            self.tcp_port = tsrv.sockets[0].getsockname()[1]
+            self._serve(tsock, tcp=True)
+            self.tcp_port = tsock.getsockname()[1]
         if self.pump:
             self._pump = loop.create_task(self._run_pump())
         log.info("control socket on %s%s", self.path,
                  f" and 127.0.0.1:{self.tcp_port}" if self.tcp_port else "")
+
+    def _serve(self, sock: socket.socket, tcp: bool) -> None:
+        assert self._loop is not None
+        sock.setblocking(False)
+        lst = _Listener(sock, tcp)
+        self._listeners.append(lst)
+        self._loop.add_reader(sock.fileno(), self._accept, lst)
+
+    @property
+    def listen_addresses(self) -> list[Any]:
+        """The bound addresses: the socket path, then ("127.0.0.1", port) when listening on
+        TCP."""
+        return [lst.sock.getsockname() for lst in self._listeners]
 
     def _group_id(self) -> int | None:
         if not self.cfg.group:
@@ -551,13 +747,22 @@ class ControlServer:
             except asyncio.CancelledError:
                 pass
             self._pump = None
-        for srv in self._servers:
-            srv.close()
+        for lst in self._listeners:
+            if lst.resting is not None:
+                lst.resting.cancel()
+            else:
+                self._loop.remove_reader(lst.sock.fileno())
+            lst.sock.close()
+        self._listeners.clear()
         for c in list(self._conns):
             c.close()
-        for srv in self._servers:
-            await srv.wait_closed()
-        self._servers.clear()
+        if self._hello_timer is not None:
+            self._hello_timer.cancel()
+            self._hello_timer = None
+        self._hello_queue.clear()
+        if self._log_timer is not None:
+            self._log_timer.cancel()
+            self._log_summary()
         try:  # remove our socket file, not one a later server put in its place
             if self._inode is not None and os.stat(self.path).st_ino == self._inode:
                 self.path.unlink()

@@ -358,7 +358,7 @@ def free_port() -> int:
 async def test_tcp_listener_needs_the_token(tmp_path, fake):
     cfg = tcfg(tmp_path, tcp_port=free_port(), tcp_token="s3cret")
     async with ControlServer(fake, cfg) as srv:
-        assert srv._servers[1].sockets[0].getsockname()[0] == "127.0.0.1"
+        assert srv.listen_addresses[1][0] == "127.0.0.1"
         for first in ({"v": 1, "type": "subscribe", "rate_hz": 5},
                       {"v": 1, "type": "hello", "token": "wrong"}, {"v": 1, "type": "hello"}):
             r, w = await asyncio.open_connection("127.0.0.1", srv.tcp_port)
@@ -375,7 +375,7 @@ async def test_tcp_listener_needs_the_token(tmp_path, fake):
 
 
 async def test_no_tcp_listener_unless_configured(server):
-    assert server.tcp_port is None and len(server._servers) == 1
+    assert server.tcp_port is None and len(server.listen_addresses) == 1
 
 
 async def test_client_sees_the_server_go_away(tmp_path, fake):

@@ -10,6 +10,7 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+import socket
 from pathlib import Path
 
 import pytest
@@ -18,7 +19,8 @@ from fake_controller import FakeController, make_telemetry
 from gimbal_vbac.config import TelemetryConfig
 from gimbal_vbac.service import socket_server
 from gimbal_vbac.service.socket_client import ControlClient
-from gimbal_vbac.service.socket_server import (ERRORS_IN_A_ROW_MAX, MALFORMED_MAX, ControlServer)
+from gimbal_vbac.service.socket_server import (ACCEPT_PER_WAKE, ERRORS_IN_A_ROW_MAX,
+                                               MALFORMED_MAX, ControlServer)
 from gimbal_vbac.telemetry import Command, CommandKind, State
 from test_socket import Raw, free_port
 
@@ -250,3 +252,98 @@ async def test_a_flooding_client_is_held_to_its_share_of_the_loop(tmp_path, fake
         throttled = conn.throttled
         assert (await raw.ask({"v": 1, "type": "command", "kind": "hold", "id": 1}))["ok"]
         assert conn.budget_s > 0 and conn.throttled == throttled
+
+
+class LoopCounter:
+    """Counts the event loop's callbacks (every Handle run), in all and per iteration of the
+    loop: a task yielding with sleep(0) runs once per iteration and marks the count (its own
+    steps are not counted)."""
+
+    def __init__(self, monkeypatch):
+        self.total = 0
+        self.per_iteration_max = 0
+        self._mark = 0
+        run = asyncio.events.Handle._run
+
+        def counting_run(handle):
+            if getattr(handle._callback, "__self__", None) is not self._task:
+                self.total += 1
+            return run(handle)
+        monkeypatch.setattr(asyncio.events.Handle, "_run", counting_run)
+        self._task = asyncio.get_running_loop().create_task(self._iterations())
+
+    async def _iterations(self) -> None:
+        while True:
+            await asyncio.sleep(0)
+            self.per_iteration_max = max(self.per_iteration_max, self.total - self._mark)
+            self._mark = self.total
+
+    def stop(self) -> None:
+        self._task.cancel()
+
+
+def queue_connections(address, n: int, data: bytes) -> None:
+    """n connections that each send ``data`` and hang up, made with blocking sockets while
+    the event loop (the server's too) waits: all n sit in the kernel's accept queue at once,
+    the worst burst a storm can hand the server."""
+    family = socket.AF_INET if isinstance(address, tuple) else socket.AF_UNIX
+    for _ in range(n):
+        with socket.socket(family, socket.SOCK_STREAM) as s:
+            s.connect(address)
+            if data:
+                s.sendall(data)
+
+
+async def wait_for(cond, timeout: float = 20.0) -> None:
+    t_end = asyncio.get_running_loop().time() + timeout
+    while not cond():
+        assert asyncio.get_running_loop().time() < t_end, "timed out"
+        await asyncio.sleep(0.01)
+
+
+@pytest.mark.parametrize("tcp", [False, True], ids=["unix", "tcp"])
+async def test_a_connect_storm_costs_bounded_work_per_connection(tmp_path, fake, monkeypatch,
+                                                                 tcp):
+    """200 connections queued at once (connect, hello, hang up), with max_clients = 1: each
+    is admitted (the full pool is swept of the dead peer before it, never a refusal), the
+    listener takes at most ACCEPT_PER_WAKE per iteration of the loop (asyncio's own server
+    took 100), a sweep polls at most max_clients descriptors, and the loop runs a bounded
+    number of callbacks per connection and per iteration, however many wait."""
+    n = 200
+    cfg = tcfg(tmp_path, max_clients=1, **({"tcp_port": free_port(), "tcp_token": "s3cret"}
+                                            if tcp else {}))
+    hello = (b'{"v":1,"type":"hello","client":"storm","token":"s3cret"}\n' if tcp else HELLO)
+    async with ControlServer(fake, cfg) as srv:
+        count = LoopCounter(monkeypatch)
+        queue_connections(srv.listen_addresses[1 if tcp else 0], n, hello)
+        await wait_for(lambda: srv.stats.accepted == n and srv.n_clients == 0)
+        await asyncio.sleep(0.05)                   # the last connections' closing callbacks
+        count.stop()
+        st = srv.stats
+        assert st.connections == n and st.rejected_full == 0 and st.auth_failures == 0
+        assert st.accept_burst_max == ACCEPT_PER_WAKE
+        assert st.accept_wakes >= n // ACCEPT_PER_WAKE
+        assert st.sweeps <= n and st.sweep_fds <= st.sweeps * cfg.max_clients
+        assert st.dead_swept > 0                    # the pool was full: the sweep let them in
+        # per connection: accept, transport set-up (2 task steps, connection_made, the
+        # reader), the worker's steps, the hello, the EOF, connection_lost: about 12
+        assert count.total <= 16 * n, (count.total / n, count.per_iteration_max)
+        # per iteration: ACCEPT_PER_WAKE connections' callbacks and the other tasks'
+        assert count.per_iteration_max <= 16 * ACCEPT_PER_WAKE + 8, (count.total / n,
+                                                                      count.per_iteration_max)
+
+
+async def test_refusals_in_a_storm_are_logged_as_a_summary(tmp_path, fake, caplog):
+    """100 refused connections (the pool is held by one client): one line at the first, one
+    summary line with the count when the server closes, not a line each."""
+    caplog.set_level(logging.INFO, logger=socket_server.__name__)
+    async with ControlServer(fake, tcfg(tmp_path, max_clients=1)) as srv:
+        holder = await ControlClient.connect(srv.path)
+        queue_connections(str(srv.path), 100, b"")
+        await wait_for(lambda: srv.stats.rejected_full == 100)
+        await holder.close()
+    lines = [r.getMessage() for r in caplog.records if r.name == socket_server.__name__
+             and "refused" in r.getMessage()]
+    assert lines == ["control socket: unix client refused (too many clients)",
+                     lines[-1]] and "99 unix refused (too many clients)" in lines[-1], lines
+    assert srv.stats.log_lines == 2
