@@ -60,7 +60,7 @@ from ..ident.drift import DriftWatch
 from ..ident.plant_file import apply_plant_file, load_plant_file
 from .commands import COMMANDS, RequestError
 from .supervisor import FrameGate, FreezeDetector, ResumeLimiter
-from .loop_health import LoopHealth
+from .loop_health import LoopHealth, freeze_startup_heap
 
 log = logging.getLogger(__name__)
 
@@ -262,6 +262,7 @@ class Controller:
         """Run until request_stop(), a STOP command, the source ends, or ``duration_s`` passes
         on the controller clock. Servos hold and the link is closed on the way out."""
         t_start = self.clock.now()
+        freeze_startup_heap()       # no full collection of the start-up heap during the run
         self.stats.loop_health.start()
         started = self._try_start_source()
         backoff = self.cfg.camera.reopen_backoff_min_s

@@ -11,17 +11,21 @@ which the loop ran nothing else, whatever clock the controller's frames are stam
 :class:`LoopHealth` keeps the lateness of the last ``window_s`` for telemetry (max and p99)
 and a fixed-size histogram of the whole run for the sim report, so memory stays bounded
 however long the process runs.
+
+:func:`freeze_startup_heap` keeps the garbage collector's full collections off the loop's
+back: the controller calls it once its start-up heap is built.
 """
 
 from __future__ import annotations
 
 import asyncio
+import gc
 import math
 from collections import deque
 
 import numpy as np
 
-__all__ = ["LoopHealth", "LOOP_HEALTH_PERIOD_S", "LOOP_HEALTH_WINDOW_S"]
+__all__ = ["LoopHealth", "LOOP_HEALTH_PERIOD_S", "LOOP_HEALTH_WINDOW_S", "freeze_startup_heap"]
 
 # 10 ms: fine enough to see a stall of one 22 ms frame period at 45 Hz, coarse enough to
 # cost nothing (one callback; ~100 per second).
@@ -37,6 +41,30 @@ _LOG_RATIO = math.log(_BIN_RATIO)
 # Telemetry asks for the window's figures once per frame; they are recomputed at most this
 # often (a percentile per frame would cost as much as the rest of the snapshot).
 _SUMMARY_PERIOD_S = 0.1
+
+
+_heap_frozen = False
+
+
+def freeze_startup_heap() -> bool:
+    """Collect, then move every object alive now out of the collector's reach (``gc.freeze``);
+    once per process (the first call; returns True then).
+
+    Why: a full (generation 2) collection walks every tracked object with the GIL held. In the
+    simulator that is ~42 000 objects (modules, the config, the world, OpenCV and numpy
+    wrappers) and 20-30 ms, a loop stall of that size every few seconds, more often while a
+    storm of connections promotes short-lived objects (tools/loop_profile.py;
+    docs/performance.md section 7). Objects of the start-up heap live for the whole run, so
+    the collector has nothing to find among them; objects created later are collected as
+    before. Once per process: a second controller in the same process (the tests) would only
+    pay another full collection for it."""
+    global _heap_frozen
+    if _heap_frozen:
+        return False
+    _heap_frozen = True
+    gc.collect()
+    gc.freeze()
+    return True
 
 
 class LoopHealth:

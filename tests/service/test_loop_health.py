@@ -71,3 +71,39 @@ def test_telemetry_carries_the_figures_through_json():
     assert back.loop_stall_max_ms == pytest.approx(12.345) and back.loop_stall_p99_ms == 1.5
     old = {k: v for k, v in Telemetry().to_json().items() if not k.startswith("loop_stall")}
     assert math.isnan(Telemetry.from_json(old).loop_stall_max_ms)
+
+
+def test_the_startup_heap_is_frozen_once(monkeypatch):
+    """Objects alive at the call leave the collector's generations (a full collection no
+    longer walks them); garbage made before it is collected first, not frozen; objects made
+    after it are collected as before; the second call does nothing."""
+    import gc
+    import weakref
+
+    from gimbal_vbac.service import loop_health
+
+    class Node:
+        pass
+
+    monkeypatch.setattr(loop_health, "_heap_frozen", False)
+    kept = Node()
+    dead = Node()
+    dead.self = dead                                    # a cycle: only the collector frees it
+    dead_ref = weakref.ref(dead)
+    del dead
+    try:
+        assert loop_health.freeze_startup_heap() is True
+        assert dead_ref() is None                       # collected, not frozen
+        assert gc.get_freeze_count() > 0
+        assert not any(o is kept for o in gc.get_objects())
+        later = Node()
+        later.self = later
+        later_ref = weakref.ref(later)
+        del later
+        gc.collect()
+        assert later_ref() is None                      # the collector still works
+        frozen = gc.get_freeze_count()
+        assert loop_health.freeze_startup_heap() is False
+        assert gc.get_freeze_count() == frozen
+    finally:
+        gc.unfreeze()                                   # back to the generations
