@@ -180,12 +180,16 @@ class ClientConnection(asyncio.Protocol):
         assert isinstance(transport, asyncio.Transport)
         self.transport = transport
         srv = self.server
+        if not srv.serving:               # accepted just before the server closed
+            self.closed = True
+            transport.abort()
+            return
         pool = srv._pools[self.tcp]
         if len(pool) >= srv.cfg.max_clients:
             srv.sweep_dead(self.tcp)
         if len(pool) >= srv.cfg.max_clients:
             srv.stats.rejected_full += 1
-            srv.note("refused (too many clients)", self.peer)
+            srv.note(f"{self.peer} client refused (too many clients)")
             self.send_error(None, f"too many clients (max_clients = {srv.cfg.max_clients}); "
                                   f"closing")
             self.closed = True
@@ -355,7 +359,7 @@ class ClientConnection(asyncio.Protocol):
         self.malformed += malformed
         if self.malformed >= MALFORMED_MAX or self.errors_in_a_row >= ERRORS_IN_A_ROW_MAX:
             self.server.stats.dropped_malformed += 1
-            self.server.note("dropped (malformed requests)", self.peer)
+            self.server.note(f"{self.peer} client dropped (malformed requests)")
             what = (f"{self.malformed} lines that are not a JSON object"
                     if self.malformed >= MALFORMED_MAX
                     else f"{self.errors_in_a_row} errors in a row")
@@ -364,21 +368,22 @@ class ClientConnection(asyncio.Protocol):
 
     def _drop_unintroduced(self) -> None:
         self.server.stats.auth_failures += 1
-        self.server.note("dropped (no valid hello" + (" with the token)" if self.tcp else ")"),
-                         self.peer)
+        self.server.note(f"{self.peer} client dropped (no valid hello"
+                         + (" with the token)" if self.tcp else ")"))
         self.close()
 
     def hello_timeout(self) -> None:
         """The hello deadline passed (called by the server's hello queue)."""
         if not self.said_hello and not self.closed:
             self.server.stats.hello_timeouts += 1
-            self.server.note("dropped (no hello within the timeout)", self.peer)
+            self.server.note(f"{self.peer} client dropped (no hello within "
+                             f"{HELLO_TIMEOUT_S:g} s)")
             self.send_error(None, f"no hello within {HELLO_TIMEOUT_S:g} s; closing")
             self.close()
 
     def _too_long(self) -> None:
         self.server.stats.lines_too_long += 1
-        self.server.note("dropped (line too long)", self.peer)
+        self.server.note(f"{self.peer} client dropped (line too long)")
         self.send_error(None, f"line longer than {self.server.cfg.max_line_bytes} bytes; "
                               f"closing")
         self.close()
@@ -399,8 +404,8 @@ class ClientConnection(asyncio.Protocol):
         t.write(data)
         if t.get_write_buffer_size() > self.server.cfg.client_buffer_bytes:
             self.server.stats.dropped_slow += 1
-            self.server.note(f"dropped (not reading: {t.get_write_buffer_size()} bytes unread, "
-                             f"client {self.client_name!r})", self.peer, logging.WARNING)
+            self.server.note(f"{self.peer} client dropped (not reading its output, over "
+                             f"client_buffer_bytes)", logging.WARNING)
             self._forget()
             t.abort()
 
@@ -491,6 +496,7 @@ class ControlServer:
         self._pools: dict[bool, set[ClientConnection]] = {False: set(), True: set()}
         self._listeners: list[_Listener] = []
         self._loop: asyncio.AbstractEventLoop | None = None
+        self.serving = False                    # between start() and close()
         # connections waiting for their hello, in order of their deadline (all have the same
         # timeout, so the order of connecting), and the one timer for the first of them
         self._hello_queue: collections.deque[tuple[float, ClientConnection]] = \
@@ -559,8 +565,9 @@ class ControlServer:
                 continue
             except OSError as exc:        # out of descriptors (EMFILE, ...), or worse
                 self.stats.accept_errors += 1
-                self.note(f"accept failed ({exc.strerror or exc}); listener paused for "
-                          f"{ACCEPT_RETRY_S:g} s", "tcp" if lst.tcp else "unix", logging.ERROR)
+                self.note(f"{'tcp' if lst.tcp else 'unix'} accept failed "
+                          f"({exc.strerror or exc}); listener paused for {ACCEPT_RETRY_S:g} s",
+                          logging.ERROR)
                 loop.remove_reader(lst.sock.fileno())
                 lst.resting = loop.call_later(ACCEPT_RETRY_S, self._resume_accept, lst)
                 break
@@ -616,17 +623,18 @@ class ControlServer:
             self._hello_timer = loop.call_at(q[0][0], self._hello_due)
 
     # -- the log of refusals and drops -------------------------------------------------------
-    def note(self, what: str, peer: str, level: int = logging.INFO) -> None:
-        """Log a refusal or a drop: the first after a quiet LOG_SUMMARY_S at once, the rest
-        counted and summed up in one line LOG_SUMMARY_S after the last line."""
+    def note(self, what: str, level: int = logging.INFO) -> None:
+        """Log a refusal or a drop (``what``: "tcp client refused (...)"): the first after a
+        quiet LOG_SUMMARY_S at once, the rest counted and summed up in one line LOG_SUMMARY_S
+        after the last line."""
         loop = self._loop
         now = loop.time() if loop is not None else time.monotonic()
         if now - self._log_t >= LOG_SUMMARY_S and not self._log_counts:
             self._log_t = now
             self.stats.log_lines += 1
-            log.log(level, "control socket: %s client %s", peer, what)
+            log.log(level, "control socket: %s", what)
             return
-        self._log_counts[f"{peer} {what}"] += 1
+        self._log_counts[what] += 1
         self._log_level = max(self._log_level, level)
         if self._log_timer is None and loop is not None:
             self._log_timer = loop.call_at(self._log_t + LOG_SUMMARY_S, self._log_summary)
@@ -639,7 +647,7 @@ class ControlServer:
         self._log_t += span
         self.stats.log_lines += 1
         log.log(self._log_level, "control socket, last %.0f s: %s", span,
-                ", ".join(f"{n} {what}" for what, n in sorted(self._log_counts.items())))
+                ", ".join(f"{n} x {what}" for what, n in sorted(self._log_counts.items())))
         self._log_counts.clear()
         self._log_level = logging.INFO
 
@@ -698,6 +706,7 @@ class ControlServer:
 
     def _serve(self, sock: socket.socket, tcp: bool) -> None:
         assert self._loop is not None
+        self.serving = True
         sock.setblocking(False)
         lst = _Listener(sock, tcp)
         self._listeners.append(lst)
@@ -747,6 +756,7 @@ class ControlServer:
             except asyncio.CancelledError:
                 pass
             self._pump = None
+        self.serving = False
         for lst in self._listeners:
             if lst.resting is not None:
                 lst.resting.cancel()

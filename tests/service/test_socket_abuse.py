@@ -345,5 +345,6 @@ async def test_refusals_in_a_storm_are_logged_as_a_summary(tmp_path, fake, caplo
     lines = [r.getMessage() for r in caplog.records if r.name == socket_server.__name__
              and "refused" in r.getMessage()]
     assert lines == ["control socket: unix client refused (too many clients)",
-                     lines[-1]] and "99 unix refused (too many clients)" in lines[-1], lines
+                     lines[-1]], lines
+    assert lines[-1].endswith(": 99 x unix client refused (too many clients)"), lines
     assert srv.stats.log_lines == 2
