@@ -364,16 +364,51 @@ def line_for(r: dict) -> str:
             + (f"; {counts}" if counts else "") + (f"; {r['error']}" if r.get("error") else ""))
 
 
+# The control socket's callbacks in the controller's loop (tools/loop_profile.py names them):
+# the server's and its connections', and asyncio's socket transports (in the controller
+# process only the control socket uses them; the serial link has its own reader).
+SOCKET_CALLBACKS = ("ControlServer", "ClientConnection", "_SelectorSocketTransport",
+                    "_SelectorTransport", "_accept_connection")
+
+
+def is_socket_callback(name: str) -> bool:
+    return any(k in name for k in SOCKET_CALLBACKS)
+
+
+def profile_summary(prof: dict) -> dict:
+    """What of the case's stalls is the socket's: its longest callback (wall, and on the
+    CPU), and the most socket-callback time inside one late tick's stretch."""
+    sock = [c for c in prof["callbacks"] if is_socket_callback(c["callback"])]
+    in_stall = [(sum(w for n, _, w, _ in st["by_callback"] if is_socket_callback(n)),
+                 sum(c for n, _, _, c in st["by_callback"] if is_socket_callback(n)), st)
+                for st in prof["stalls"]]
+    worst = max(in_stall, key=lambda x: x[0], default=(0.0, 0.0, None))
+    return {"socket_callback_max_ms": max((c["max_ms"] for c in sock), default=0.0),
+            "socket_callback_max_cpu_ms": max((c.get("max_cpu_ms", 0.0) for c in sock),
+                                              default=0.0),
+            "socket_in_a_stall_ms": round(worst[0], 2),
+            "socket_in_a_stall_cpu_ms": round(worst[1], 2),
+            "frame_step_max_cpu_ms": max((c.get("max_cpu_ms", 0.0) for c in prof["callbacks"]
+                                          if c["callback"] == "task simulate"), default=0.0),
+            "full_collections": len(prof.get("gc_full", []))}
+
+
 def profile_lines(r: dict) -> list[str]:
     """--profile: the case's longest callbacks and how its worst stalls were spent."""
     prof = r.get("profile")
     if not prof:
         return []
     out = ["    longest callbacks: " + "; ".join(
-        f"{c['callback']} {c['max_ms']:.1f} ms (x{c['count']}, cpu {c['cpu_ms']:.0f} ms total)"
-        for c in prof["callbacks"][:4])]
+        f"{c['callback']} {c['max_ms']:.1f} ms (cpu max {c.get('max_cpu_ms', 0):.1f}, "
+        f"x{c['count']})" for c in prof["callbacks"][:4])]
     out.append("    gc: " + "; ".join(f"gen {g['generation']} x{g['count']} max {g['max_ms']:.1f} ms"
                                       for g in prof.get("gc", [])))
+    s = profile_summary(prof)
+    out.append(f"    the socket's callbacks: longest {s['socket_callback_max_ms']:.1f} ms "
+               f"(on the CPU at most {s['socket_callback_max_cpu_ms']:.1f} ms); at most "
+               f"{s['socket_in_a_stall_ms']:.1f} ms (cpu {s['socket_in_a_stall_cpu_ms']:.1f}) "
+               f"within one late tick; the frame step (task simulate) on the CPU at most "
+               f"{s['frame_step_max_cpu_ms']:.1f} ms")
     stalls = sorted(prof["stalls"], key=lambda st: -st["late_ms"])
     out.append(f"    {len(stalls)} ticks over {prof['stall_ms']:g} ms late; the worst:")
     for st in stalls[:3]:
@@ -418,6 +453,16 @@ async def main_async(args) -> int:
     print(f"no attack: loop stall max {_fmt(base['loop_stall_max_ms'])} ms, p99 "
           f"{_fmt(base['loop_stall_p99_ms'])} ms"
           + (f"; no stall figure (run killed) for {', '.join(missing)}" if missing else ""))
+    profiled = [(r["case"], profile_summary(r["profile"])) for r in results if r.get("profile")]
+    if profiled:
+        worst = max(profiled, key=lambda cs: cs[1]["socket_in_a_stall_ms"])
+        print(f"profile: the socket's callbacks took at most {worst[1]['socket_in_a_stall_ms']:.1f}"
+              f" ms (cpu {worst[1]['socket_in_a_stall_cpu_ms']:.1f}) of one late tick's stretch "
+              f"({worst[0]}), their longest callback on the CPU "
+              f"{max(s['socket_callback_max_cpu_ms'] for _, s in profiled):.1f} ms; the frame "
+              f"step on the CPU at most {max(s['frame_step_max_cpu_ms'] for _, s in profiled):.1f}"
+              f" ms; full collections during the runs: "
+              f"{sum(s['full_collections'] for _, s in profiled)}")
     print(json.dumps({"attacks": len(attacks),
                       "loop_stall_max_ms": round(max(stalls), 1) if stalls and not missing
                       else None,

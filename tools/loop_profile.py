@@ -7,14 +7,18 @@ Runs the module (as ``python -m``) with ``asyncio.events.Handle._run`` and the s
 ``select`` wrapped, and writes OUT.json at exit:
 
 * ``callbacks``: per callback (a task's coroutine, or the function a handle calls) the
-  count, total and longest wall time and total CPU time of the loop's thread, longest first;
+  count, total and longest wall time, total and longest CPU time of the loop's thread,
+  longest first;
 * ``stalls``: for every tick of the controller's loop-health timer that ran more than
   ``--stall-ms`` late (docs/performance.md section 7), how that stretch of wall time was
   spent: in callbacks (``callbacks_ms``, of which ``callbacks_cpu_ms`` on the CPU: the rest
   of a callback's wall time is the thread waiting for a core or for the GIL), in
   ``select()`` past the moment the timer was due (``select_late_ms``: the kernel woke the
   thread late, or it waited for the GIL to come back), and the rest (the loop's own
-  bookkeeping); with the five longest callbacks in that stretch.
+  bookkeeping); with the five longest callbacks in that stretch and every callback's share
+  of it (``by_callback``: name, count, wall ms, CPU ms);
+* ``gc`` / ``gc_full``: the collector's passes per generation, and every full collection
+  with the number of objects it walked.
 
 So a stall can be put on our code (a long callback on the CPU) or on the machine (the loop
 waiting in select or for the GIL while the simulator's threads or other processes run). This
@@ -51,7 +55,7 @@ class _Profile:
         self.gc_agg = [[0, 0.0, 0.0] for _ in range(3)]  # per generation: count, total, max
         self.gc_full: list[dict] = []                # every full collection: when, how long
         self._gc_t0 = 0.0
-        self.agg: dict = {}                          # key -> [count, total, max, cpu]
+        self.agg: dict = {}                 # key -> [count, total, max, cpu, max cpu]
         self.labels: dict = {}
         self.stalls: list[dict] = []
         self.t_start = _clock()
@@ -97,6 +101,13 @@ class _Profile:
         gcs = [(min(g[1], t_now) - max(g[0], t_due), g[2]) for g in self.gcs
                if g[1] > t_due and g[0] < t_now]
         top = sorted(cbs, key=lambda e: e[0] - e[1])[:5]
+        share: dict = {}
+        for e in cbs:
+            w = min(e[1], t_now) - max(e[0], t_due)
+            a = share.setdefault(e[3], [0, 0.0, 0.0])
+            a[0] += 1
+            a[1] += w
+            a[2] += e[2] * w / max(e[1] - e[0], 1e-9)
         self.stalls.append({
             "t_s": round(t_due - self.t_start, 3), "late_ms": round(late_s * 1e3, 2),
             "callbacks": len(cbs), "callbacks_ms": round(in_cb * 1e3, 2),
@@ -105,14 +116,17 @@ class _Profile:
             "gc_ms": round(sum(d for d, _ in gcs) * 1e3, 2),
             "gc_generations": sorted({g for _, g in gcs}),
             "longest": [[self.labels[e[3]], round((e[1] - e[0]) * 1e3, 2),
-                         round(e[2] * 1e3, 2)] for e in top]})
+                         round(e[2] * 1e3, 2)] for e in top],
+            "by_callback": [[self.labels[k], a[0], round(a[1] * 1e3, 2), round(a[2] * 1e3, 2)]
+                            for k, a in sorted(share.items(), key=lambda kv: -kv[1][1])]})
 
     def dump(self, path: str) -> None:
         rows = sorted(self.agg.items(), key=lambda kv: -kv[1][2])
         out = {"stall_ms": self.stall_s * 1e3, "run_s": round(_clock() - self.t_start, 2),
                "callbacks": [{"callback": self.labels[k], "count": a[0],
                               "total_ms": round(a[1] * 1e3, 2), "max_ms": round(a[2] * 1e3, 3),
-                              "cpu_ms": round(a[3] * 1e3, 2)} for k, a in rows],
+                              "cpu_ms": round(a[3] * 1e3, 2), "max_cpu_ms": round(a[4] * 1e3, 3)}
+                             for k, a in rows],
                "gc": [{"generation": g, "count": a[0], "total_ms": round(a[1] * 1e3, 2),
                        "max_ms": round(a[2] * 1e3, 2)} for g, a in enumerate(self.gc_agg)],
                "gc_full": self.gc_full,
@@ -143,13 +157,15 @@ def install(out_path: str, stall_ms: float = 10.0) -> _Profile:
             prof.ring.append((t0, t1, c, k))
             a = prof.agg.get(k)
             if a is None:
-                prof.agg[k] = [1, t1 - t0, t1 - t0, c]
+                prof.agg[k] = [1, t1 - t0, t1 - t0, c, c]
             else:
                 a[0] += 1
                 a[1] += t1 - t0
                 a[3] += c
                 if t1 - t0 > a[2]:
                     a[2] = t1 - t0
+                if c > a[4]:
+                    a[4] = c
 
     asyncio.events.Handle._run = _run
     sel_cls = type(selectors.DefaultSelector())
