@@ -6,8 +6,10 @@ For each case a fresh real-time simulation is started in a subprocess,
 temporary config), and the operator's client (the UI's ControlClient on the Unix socket,
 subscribed at 20 Hz) attaches and waits for the lock. Then one attack runs from this process,
 bounded in count and in time (--attack-s), on this machine only (the Unix socket and
-127.0.0.1), followed by --settle-s of quiet; the operator stops the controller and its report
-gives the event loop's stall (lateness of its 10 ms timer, wall time; docs/performance.md):
+127.0.0.1), followed by --settle-s of quiet; then the operator reads the event loop's stall
+(lateness of its 10 ms timer, wall time; docs/performance.md) over the last 5 s from its
+telemetry -- the attack, the settling and the end of the warm-up, not the controller's
+start-up -- and stops the controller, whose report gives the whole run's figures:
 
   none            no attack: the figure every other case is compared with
   flood           256 KiB writes of "x\\n" lines (not JSON), on the Unix socket
@@ -20,12 +22,15 @@ gives the event loop's stall (lateness of its 10 ms timer, wall time; docs/perfo
   rapid_connects  up to 1000 sequential connect + hello + close (not read) on TCP, while a
                   tool with the token connects every 50 ms (a refusal of it is false)
 
-Per case it prints the loop stall max / p99 (whole run, from the sim report), whether the
+Per case it prints the loop stall max / p99 (the last 5 s; the whole run's beside), whether the
 operator's client kept getting telemetry (no gap over 1 s) and could connect afresh during
 the attack (lockout otherwise), tracebacks (in the controller's stderr, or "internal server
 error" replies), and the attack's own counts. The last line is one JSON object:
 ``{"attacks": n, "loop_stall_max_ms": x, "operator_lockouts": n, "tracebacks": n}`` over
-the attacks (the no-attack figure is on the line before it).
+the attacks (the no-attack figure is on the line before it). With --profile the controller
+runs under tools/loop_profile.py and each case says which callbacks its stalls were spent in:
+the socket's, the frame step's, the collector's, or none (the loop waiting for a core or the
+GIL).
 
     python tools/bench_socket_abuse.py [--attack-s 3] [--settle-s 1] [--only flood,idle_clients]
 """
@@ -35,6 +40,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import math
 import os
 import secrets
 import signal
@@ -52,6 +58,7 @@ sys.path.insert(0, str(ROOT))
 
 from gimbal_vbac.cliargs import load_config_or_exit, positive_float  # noqa: E402
 from gimbal_vbac.config import SIM_CONFIG  # noqa: E402
+from gimbal_vbac.service.loop_health import LOOP_HEALTH_WINDOW_S  # noqa: E402
 from gimbal_vbac.service.socket_client import ControlClient  # noqa: E402
 from gimbal_vbac.telemetry import Command, CommandKind  # noqa: E402
 
@@ -294,6 +301,12 @@ async def run_case(name: str, config: Path, port: int, token: str, max_clients: 
             await asyncio.sleep(args.attack_s)
         result["attack_s"] = round(time.monotonic() - t0, 2)
         await asyncio.sleep(args.settle_s)
+        # the controller's figures over its last LOOP_HEALTH_WINDOW_S (the attack, the
+        # settling and the end of the warm-up), from the latest telemetry line
+        snap = op.client.snapshot()
+        result["window_to_monotonic"] = time.monotonic()
+        result["loop_stall_max_ms"] = _finite(snap.loop_stall_max_ms)
+        result["loop_stall_p99_ms"] = _finite(snap.loop_stall_p99_ms)
         got = op.client.telemetry_count - op.count0
         result.update(counts=dict(counts), telemetry_lines=got,
                       max_gap_s=round(op.max_gap_s, 3),
@@ -317,12 +330,14 @@ async def run_case(name: str, config: Path, port: int, token: str, max_clients: 
         "internal_errors", 0)
     if report.is_file():
         rep = json.loads(report.read_text())
-        result["loop_stall_max_ms"] = rep.get("loop_stall_max_ms")
-        result["loop_stall_p99_ms"] = rep.get("loop_stall_p99_ms")
+        result["run_stall_max_ms"] = rep.get("loop_stall_max_ms")
+        result["run_stall_p99_ms"] = rep.get("loop_stall_p99_ms")
         result["loop_hz"] = rep.get("loop_hz")
     else:
-        result["loop_stall_max_ms"] = result["loop_stall_p99_ms"] = None
+        result["run_stall_max_ms"] = result["run_stall_p99_ms"] = None
         result["error"] = f"no report (exit {proc.returncode}): {text.strip()[-300:]}"
+    result.setdefault("loop_stall_max_ms", None)
+    result.setdefault("loop_stall_p99_ms", None)
     if args.profile and profile.is_file():
         result["profile"] = json.loads(profile.read_text())
     return result
@@ -353,12 +368,18 @@ def _fmt(x) -> str:
     return "n/a" if x is None else f"{x:.1f}"
 
 
+def _finite(x: float) -> float | None:
+    return None if x is None or not math.isfinite(x) else round(float(x), 3)
+
+
 def line_for(r: dict) -> str:
     op = "yes" if r.get("operator_ok") else "NO (lockout)"
     counts = ", ".join(f"{k} {v}" for k, v in sorted(r.get("counts", {}).items()))
     extra = f"; {r['fresh_connect_error']}" if r.get("fresh_connect_error") else ""
     return (f"{r['case']:15s} loop stall max {_fmt(r['loop_stall_max_ms']):>7s} ms, "
-            f"p99 {_fmt(r['loop_stall_p99_ms']):>6s} ms; operator telemetry {op} "
+            f"p99 {_fmt(r['loop_stall_p99_ms']):>6s} ms (whole run "
+            f"{_fmt(r.get('run_stall_max_ms'))} / {_fmt(r.get('run_stall_p99_ms'))}); "
+            f"operator telemetry {op} "
             f"(longest gap {r.get('max_gap_s', float('nan')):.2f} s, "
             f"{r.get('telemetry_lines', 0)} lines){extra}; tracebacks {r['tracebacks']}"
             + (f"; {counts}" if counts else "") + (f"; {r['error']}" if r.get("error") else ""))
@@ -375,22 +396,40 @@ def is_socket_callback(name: str) -> bool:
     return any(k in name for k in SOCKET_CALLBACKS)
 
 
-def profile_summary(prof: dict) -> dict:
-    """What of the case's stalls is the socket's: its longest callback (wall, and on the
-    CPU), and the most socket-callback time inside one late tick's stretch."""
-    sock = [c for c in prof["callbacks"] if is_socket_callback(c["callback"])]
+def window_stalls(prof: dict, r: dict) -> list[dict]:
+    """The profile's late ticks within the window the case's stall figure covers."""
+    t_to = r.get("window_to_monotonic")
+    if t_to is None or "t_start_monotonic" not in prof:
+        return prof["stalls"]
+    t_from = t_to - LOOP_HEALTH_WINDOW_S
+    return [st for st in prof["stalls"]
+            if t_from <= prof["t_start_monotonic"] + st["t_s"] <= t_to]
+
+
+def profile_summary(prof: dict, r: dict) -> dict:
+    """What of the case's stalls (within its window) is the socket's: the most socket-callback
+    time inside one late tick's stretch, and the longest socket callback; against the
+    longest frame step (the controller's ``simulate`` task) in a late tick, and full
+    collections."""
+    stalls = window_stalls(prof, r)
     in_stall = [(sum(w for n, _, w, _ in st["by_callback"] if is_socket_callback(n)),
-                 sum(c for n, _, _, c in st["by_callback"] if is_socket_callback(n)), st)
-                for st in prof["stalls"]]
-    worst = max(in_stall, key=lambda x: x[0], default=(0.0, 0.0, None))
-    return {"socket_callback_max_ms": max((c["max_ms"] for c in sock), default=0.0),
-            "socket_callback_max_cpu_ms": max((c.get("max_cpu_ms", 0.0) for c in sock),
+                 sum(c for n, _, _, c in st["by_callback"] if is_socket_callback(n)))
+                for st in stalls]
+    sock = max(in_stall, default=(0.0, 0.0))
+    frame = [(w, c) for st in stalls for n, _, w, c in st["by_callback"] if n == "task simulate"]
+    sock_cbs = [c for c in prof["callbacks"] if is_socket_callback(c["callback"])]
+    return {"late_ticks": len(stalls),
+            "worst_late_ms": max((st["late_ms"] for st in stalls), default=0.0),
+            "socket_in_a_stall_ms": round(sock[0], 2),
+            "socket_in_a_stall_cpu_ms": round(sock[1], 2),
+            "socket_callback_max_cpu_ms": max((c.get("max_cpu_ms", 0.0) for c in sock_cbs),
                                               default=0.0),
-            "socket_in_a_stall_ms": round(worst[0], 2),
-            "socket_in_a_stall_cpu_ms": round(worst[1], 2),
-            "frame_step_max_cpu_ms": max((c.get("max_cpu_ms", 0.0) for c in prof["callbacks"]
-                                          if c["callback"] == "task simulate"), default=0.0),
-            "full_collections": len(prof.get("gc_full", []))}
+            "frame_step_in_a_stall_ms": round(max((w for w, _ in frame), default=0.0), 2),
+            "frame_step_in_a_stall_cpu_ms": round(max((c for _, c in frame), default=0.0), 2),
+            "gc_in_a_stall_ms": round(max((st.get("gc_ms", 0.0) for st in stalls),
+                                          default=0.0), 2),
+            "full_collections": sum(1 for g in prof.get("gc_full", [])
+                                    if g.get("during_loop_health", True))}
 
 
 def profile_lines(r: dict) -> list[str]:
@@ -403,14 +442,17 @@ def profile_lines(r: dict) -> list[str]:
         f"x{c['count']})" for c in prof["callbacks"][:4])]
     out.append("    gc: " + "; ".join(f"gen {g['generation']} x{g['count']} max {g['max_ms']:.1f} ms"
                                       for g in prof.get("gc", [])))
-    s = profile_summary(prof)
-    out.append(f"    the socket's callbacks: longest {s['socket_callback_max_ms']:.1f} ms "
-               f"(on the CPU at most {s['socket_callback_max_cpu_ms']:.1f} ms); at most "
-               f"{s['socket_in_a_stall_ms']:.1f} ms (cpu {s['socket_in_a_stall_cpu_ms']:.1f}) "
-               f"within one late tick; the frame step (task simulate) on the CPU at most "
-               f"{s['frame_step_max_cpu_ms']:.1f} ms")
-    stalls = sorted(prof["stalls"], key=lambda st: -st["late_ms"])
-    out.append(f"    {len(stalls)} ticks over {prof['stall_ms']:g} ms late; the worst:")
+    s = profile_summary(prof, r)
+    out.append(f"    in the window: {s['late_ticks']} ticks over {prof['stall_ms']:g} ms late "
+               f"(worst {s['worst_late_ms']:.1f}); in one of them at most: the socket's "
+               f"callbacks {s['socket_in_a_stall_ms']:.1f} ms (cpu "
+               f"{s['socket_in_a_stall_cpu_ms']:.1f}), the frame step "
+               f"{s['frame_step_in_a_stall_ms']:.1f} ms (cpu "
+               f"{s['frame_step_in_a_stall_cpu_ms']:.1f}), the collector "
+               f"{s['gc_in_a_stall_ms']:.1f} ms; the socket's longest callback on the CPU "
+               f"{s['socket_callback_max_cpu_ms']:.1f} ms")
+    stalls = sorted(window_stalls(prof, r), key=lambda st: -st["late_ms"])
+    out.append("    the worst in the window:")
     for st in stalls[:3]:
         top = ", ".join(f"{n} {w:.1f}/{c:.1f}" for n, w, c in st["longest"][:3])
         out.append(f"      {st['late_ms']:.1f} ms at {st['t_s']:.1f} s: {st['callbacks']} "
@@ -451,17 +493,20 @@ async def main_async(args) -> int:
     missing = [r["case"] for r in attacks if r["loop_stall_max_ms"] is None]
     base = results[0]
     print(f"no attack: loop stall max {_fmt(base['loop_stall_max_ms'])} ms, p99 "
-          f"{_fmt(base['loop_stall_p99_ms'])} ms"
+          f"{_fmt(base['loop_stall_p99_ms'])} ms (whole run {_fmt(base.get('run_stall_max_ms'))}"
+          f" / {_fmt(base.get('run_stall_p99_ms'))} ms)"
           + (f"; no stall figure (run killed) for {', '.join(missing)}" if missing else ""))
-    profiled = [(r["case"], profile_summary(r["profile"])) for r in results if r.get("profile")]
+    profiled = [(r["case"], profile_summary(r["profile"], r)) for r in results
+                if r.get("profile")]
     if profiled:
-        worst = max(profiled, key=lambda cs: cs[1]["socket_in_a_stall_ms"])
-        print(f"profile: the socket's callbacks took at most {worst[1]['socket_in_a_stall_ms']:.1f}"
-              f" ms (cpu {worst[1]['socket_in_a_stall_cpu_ms']:.1f}) of one late tick's stretch "
-              f"({worst[0]}), their longest callback on the CPU "
-              f"{max(s['socket_callback_max_cpu_ms'] for _, s in profiled):.1f} ms; the frame "
-              f"step on the CPU at most {max(s['frame_step_max_cpu_ms'] for _, s in profiled):.1f}"
-              f" ms; full collections during the runs: "
+        def most(key: str) -> str:
+            case, s = max(profiled, key=lambda cs: cs[1][key])
+            return f"{s[key]:.1f} ms ({case})"
+        print(f"profile, within one late tick at most: the socket's callbacks "
+              f"{most('socket_in_a_stall_ms')}, on the CPU {most('socket_in_a_stall_cpu_ms')}; "
+              f"the frame step {most('frame_step_in_a_stall_ms')}, on the CPU "
+              f"{most('frame_step_in_a_stall_cpu_ms')}; the collector "
+              f"{most('gc_in_a_stall_ms')}; full collections while measured: "
               f"{sum(s['full_collections'] for _, s in profiled)}")
     print(json.dumps({"attacks": len(attacks),
                       "loop_stall_max_ms": round(max(stalls), 1) if stalls and not missing
@@ -487,8 +532,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="time bound of each attack, s (default 3)")
     ap.add_argument("--settle-s", type=positive_float, default=1.0,
                     help="quiet time after each attack before the controller is stopped, s")
-    ap.add_argument("--warmup-s", type=positive_float, default=1.0,
-                    help="time after the lock before the attack starts, s")
+    ap.add_argument("--warmup-s", type=positive_float, default=2.0,
+                    help="time after the lock before the attack starts, s (default 2: the "
+                         "stall window reaches 1 s into it, not back to the lock)")
     ap.add_argument("--only", type=_attack_list, default=list(ATTACKS), metavar="A,B",
                     help=f"attacks to run (default all: {','.join(ATTACKS)})")
     ap.add_argument("--logs", metavar="DIR", help="keep each run's stderr as DIR/CASE.stderr "
@@ -501,6 +547,10 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.attack_s > 60 or args.settle_s > 60 or args.warmup_s > 60:
         ap.error("--attack-s/--settle-s/--warmup-s: expected at most 60 s each")
+    if args.attack_s + args.settle_s > LOOP_HEALTH_WINDOW_S:
+        ap.error(f"--attack-s + --settle-s: expected at most {LOOP_HEALTH_WINDOW_S:g} s (the "
+                 f"stall figure is the controller's last {LOOP_HEALTH_WINDOW_S:g} s), got "
+                 f"{args.attack_s + args.settle_s:g}")
     return asyncio.run(main_async(args))
 
 

@@ -59,6 +59,7 @@ class _Profile:
         self.labels: dict = {}
         self.stalls: list[dict] = []
         self.t_start = _clock()
+        self.t_health = None          # when the first loop-health tick was due
 
     def key(self, cb) -> object:
         owner = getattr(cb, "__self__", None)
@@ -89,6 +90,9 @@ class _Profile:
             self.gc_full.append({"t_s": round(self._gc_t0 - self.t_start, 3),
                                  "ms": round((t1 - self._gc_t0) * 1e3, 2),
                                  "tracked_objects": len(gc.get_objects()),
+                                 # the controller's own freeze_startup_heap() runs one
+                                 # before its loop-health timer starts, outside any stall
+                                 "during_loop_health": self.t_health is not None,
                                  "frozen_objects": gc.get_freeze_count()})
 
     def explain(self, t_due: float, t_now: float, late_s: float) -> None:
@@ -123,6 +127,11 @@ class _Profile:
     def dump(self, path: str) -> None:
         rows = sorted(self.agg.items(), key=lambda kv: -kv[1][2])
         out = {"stall_ms": self.stall_s * 1e3, "run_s": round(_clock() - self.t_start, 2),
+               # time.monotonic() at the start: the stalls' t_s are from it (the clock is
+               # system-wide, so another process can place them in its own timeline)
+               "t_start_monotonic": self.t_start,
+               "loop_health_from_s": None if self.t_health is None
+               else round(self.t_health - self.t_start, 3),
                "callbacks": [{"callback": self.labels[k], "count": a[0],
                               "total_ms": round(a[1] * 1e3, 2), "max_ms": round(a[2] * 1e3, 3),
                               "cpu_ms": round(a[3] * 1e3, 2), "max_cpu_ms": round(a[4] * 1e3, 3)}
@@ -145,6 +154,8 @@ def install(out_path: str, stall_ms: float = 10.0) -> _Profile:
         c0 = _cpu()
         owner = getattr(cb, "__self__", None)
         if type(owner).__name__ == "LoopHealth" and getattr(cb, "__name__", "") == "_tick":
+            if prof.t_health is None:
+                prof.t_health = handle._when
             late = t0 - handle._when
             if late > prof.stall_s:
                 prof.explain(handle._when, t0, late)

@@ -74,7 +74,13 @@ class LoopHealth:
     def __init__(self, period_s: float = LOOP_HEALTH_PERIOD_S,
                  window_s: float = LOOP_HEALTH_WINDOW_S):
         self.period_s = float(period_s)
-        self._window: deque[float] = deque(maxlen=max(1, int(round(window_s / period_s))))
+        self.window_s = float(window_s)
+        # The last window_s of samples, and when each was taken. Late ticks come less often
+        # than one per period, so a count alone would reach back further than window_s (500
+        # ticks took 6-7 s under load); the count bounds the memory.
+        n = max(1, int(round(window_s / period_s)))
+        self._window: deque[float] = deque(maxlen=n)
+        self._window_t: deque[float] = deque(maxlen=n)
         self._hist = np.zeros(_BINS, np.int64)
         self.samples = 0
         self.max_ms = 0.0
@@ -101,17 +107,24 @@ class LoopHealth:
         loop = self._loop
         assert loop is not None
         now = loop.time()
-        self.record(now - self._due)
+        self.record(now - self._due, now)
         # The next tick is due one period after this one ran: a stall counts once, as one
         # late sample, not as a burst of catch-up ticks.
         self._due = now + self.period_s
         self._handle = loop.call_at(self._due, self._tick)
 
     # ---------------------------------------------------------------- samples
-    def record(self, late_s: float) -> None:
-        """One lateness sample in seconds (negative: the loop ran the timer a hair early)."""
+    def record(self, late_s: float, t: float | None = None) -> None:
+        """One lateness sample in seconds (negative: the loop ran the timer a hair early),
+        taken at ``t`` (the loop's clock; samples older than window_s then leave the
+        window). Without ``t`` the window is the last window_s / period_s samples."""
         late_ms = max(0.0, float(late_s) * 1e3)
         self._window.append(late_ms)
+        self._window_t.append(math.nan if t is None else t)
+        if t is not None:
+            while t - self._window_t[0] > self.window_s:
+                self._window.popleft()
+                self._window_t.popleft()
         k = 0 if late_ms <= _BIN_LO_MS else int(math.log(late_ms / _BIN_LO_MS) / _LOG_RATIO) + 1
         self._hist[min(k, _BINS - 1)] += 1
         self.samples += 1

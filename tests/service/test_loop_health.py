@@ -39,6 +39,18 @@ def test_run_p99_of_a_frozen_loop_is_not_capped():
     assert 2000.0 * 0.99 <= h.run_summary()["loop_stall_p99_ms"] <= 2000.0
 
 
+def test_the_window_is_the_last_window_s_when_ticks_come_late():
+    """Ticks 30 ms apart (20 ms late each) with a 100-sample, 1 s window: the window holds
+    the last second (34 samples), not the last 100 samples (3 s); an old stall leaves it."""
+    h = LoopHealth(period_s=0.01, window_s=1.0)
+    h.record(0.300, t=0.0)                              # a 300 ms stall at t = 0
+    for k in range(1, 60):
+        h.record(0.020, t=0.03 * k)                     # t = 0.03 .. 1.77 s
+    assert h.window()[0] == pytest.approx(20.0)         # the stall is over 1 s ago
+    assert len(h._window) == 34                         # t = 0.78 .. 1.77 s
+    assert h.run_summary()["loop_stall_max_ms"] == pytest.approx(300.0)   # the run keeps it
+
+
 def test_window_rate_limit_returns_the_cached_figures():
     h = LoopHealth(period_s=0.01, window_s=1.0)
     h.record(0.001)

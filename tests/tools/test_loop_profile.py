@@ -65,4 +65,5 @@ def test_a_stall_is_put_on_the_callback_that_held_the_loop(tmp_path):
     coll = [st for st in prof["stalls"] if st["longest"][0][0] == "collect"]
     assert len(coll) == 1 and 2 in coll[0]["gc_generations"] and coll[0]["gc_ms"] > 0
     assert [g["generation"] for g in prof["gc"]] == [0, 1, 2] and prof["gc"][2]["count"] >= 1
-    assert prof["gc_full"] and prof["gc_full"][0]["tracked_objects"] > 0
+    full = [g for g in prof["gc_full"] if g["during_loop_health"]]
+    assert full and full[0]["tracked_objects"] > 0 and prof["loop_health_from_s"] > 0

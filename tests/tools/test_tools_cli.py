@@ -35,6 +35,9 @@ ROOT = Path(__file__).resolve().parents[2]
      "argument --only: expected a comma-separated list of flood, blank_lines"),
     ("bench_socket_abuse.py", ["--attack-s", "600"],
      "--attack-s/--settle-s/--warmup-s: expected at most 60 s each"),
+    ("bench_socket_abuse.py", ["--attack-s", "4.5"],
+     "--attack-s + --settle-s: expected at most 5 s (the stall figure is the controller's "
+     "last 5 s), got 5.5"),
     ("bench_socket_abuse.py", ["--profile-stall-ms", "-1"],
      "argument --profile-stall-ms: expected a number > 0, got '-1'"),
     ("loop_profile.py", ["out.json", "--stall-ms", "x", "-m", "json.tool"],
