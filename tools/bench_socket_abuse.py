@@ -6,7 +6,8 @@ For each case a fresh real-time simulation is started in a subprocess,
 temporary config), and the operator's client (the UI's ControlClient on the Unix socket,
 subscribed at 20 Hz) attaches and waits for the lock. Then one attack runs from this process,
 bounded in count and in time (--attack-s), on this machine only (the Unix socket and
-127.0.0.1), followed by --settle-s of quiet; then the operator reads the event loop's stall
+127.0.0.1), followed by quiet until --attack-s + --settle-s have passed (an attack that ends
+early at its count bound gets a longer quiet); then the operator reads the event loop's stall
 (lateness of its 10 ms timer, wall time; docs/performance.md) over the last 5 s from its
 telemetry -- the attack, the settling and the end of the warm-up, not the controller's
 start-up -- and stops the controller, whose report gives the whole run's figures:
@@ -300,7 +301,10 @@ async def run_case(name: str, config: Path, port: int, token: str, max_clients: 
             counts = Counts()
             await asyncio.sleep(args.attack_s)
         result["attack_s"] = round(time.monotonic() - t0, 2)
-        await asyncio.sleep(args.settle_s)
+        # quiet until the attack's full time bound and the settling have passed, also after
+        # an attack that ended early at its count bound: the stall window then always holds
+        # the warm-up's last second, the attack and the settling
+        await asyncio.sleep(max(args.settle_s, t_end + args.settle_s - time.monotonic()))
         # the controller's figures over its last LOOP_HEALTH_WINDOW_S (the attack, the
         # settling and the end of the warm-up), from the latest telemetry line
         snap = op.client.snapshot()
@@ -473,7 +477,9 @@ async def main_async(args) -> int:
         print(f"# real-time sim per case, attack {args.attack_s:g} s + settle {args.settle_s:g} s; "
               f"max_clients {cfg.telemetry.max_clients}, max_line_bytes "
               f"{cfg.telemetry.max_line_bytes}; loop stall = lateness of the controller's "
-              f"10 ms timer over the whole run (wall time)", flush=True)
+              f"10 ms timer (wall time) over its last {LOOP_HEALTH_WINDOW_S:g} s: the attack, "
+              f"the settling and the warm-up's last "
+              f"{LOOP_HEALTH_WINDOW_S - args.attack_s - args.settle_s:g} s", flush=True)
         results = []
         for name in cases:
             r = await run_case(name, config, port, token, cfg.telemetry.max_clients, args, work)
