@@ -97,8 +97,9 @@ PUMP_IDLE_S = 1.0
 # accepts up to its listen backlog (100) in one callback, and each of those connections then
 # costs ~10 callbacks (~0.15 ms of CPU) in the next iterations: a burst of rapid connects held
 # the loop 24-51 ms (docs/performance.md section 7). Four keep a burst's work under ~1 ms per
-# iteration; the listener stays readable, so the rest are taken on the next iterations (the
-# loop runs hundreds a second: over 1000 connects/s).
+# iteration; the listener stays readable, so the rest are taken on the next iterations: 1000
+# queued connections were accepted, answered and closed in 0.2 s (~5000/s, the 2-core
+# machine under load), far above what a client needs.
 ACCEPT_PER_WAKE = 4
 # The kernel's queue of connections not yet accepted: clients beyond the per-iteration accepts
 # wait there instead of being refused (on the Unix socket a full queue fails the connect).
