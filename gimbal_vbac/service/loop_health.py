@@ -30,7 +30,8 @@ __all__ = ["LoopHealth", "LOOP_HEALTH_PERIOD_S", "LOOP_HEALTH_WINDOW_S", "freeze
 # 10 ms: fine enough to see a stall of one 22 ms frame period at 45 Hz, coarse enough to
 # cost nothing (one callback; ~100 per second).
 LOOP_HEALTH_PERIOD_S = 0.010
-# Telemetry's figures cover the last 5 s (500 samples: p99 is the 5th largest).
+# Telemetry's figures cover the last 5 s by the clock (at most 500 samples: when every tick
+# is on time, p99 is the 5th largest).
 LOOP_HEALTH_WINDOW_S = 5.0
 # The whole-run histogram: 1 % wide logarithmic bins from 0.01 ms to 100 s (1621 bins), so
 # p99 is known to 1 % from a tiny stall to a frozen loop; the exact maximum is kept apart.
