@@ -11,22 +11,27 @@ which the loop ran nothing else, whatever clock the controller's frames are stam
 :class:`LoopHealth` keeps the lateness of the last ``window_s`` for telemetry (max and p99)
 and a fixed-size histogram of the whole run for the sim report, so memory stays bounded
 however long the process runs.
+
+:func:`freeze_startup_heap` keeps the garbage collector's full collections off the loop's
+back: the controller calls it once its start-up heap is built.
 """
 
 from __future__ import annotations
 
 import asyncio
+import gc
 import math
 from collections import deque
 
 import numpy as np
 
-__all__ = ["LoopHealth", "LOOP_HEALTH_PERIOD_S", "LOOP_HEALTH_WINDOW_S"]
+__all__ = ["LoopHealth", "LOOP_HEALTH_PERIOD_S", "LOOP_HEALTH_WINDOW_S", "freeze_startup_heap"]
 
 # 10 ms: fine enough to see a stall of one 22 ms frame period at 45 Hz, coarse enough to
 # cost nothing (one callback; ~100 per second).
 LOOP_HEALTH_PERIOD_S = 0.010
-# Telemetry's figures cover the last 5 s (500 samples: p99 is the 5th largest).
+# Telemetry's figures cover the last 5 s by the clock (at most 500 samples: when every tick
+# is on time, p99 is the 5th largest).
 LOOP_HEALTH_WINDOW_S = 5.0
 # The whole-run histogram: 1 % wide logarithmic bins from 0.01 ms to 100 s (1621 bins), so
 # p99 is known to 1 % from a tiny stall to a frozen loop; the exact maximum is kept apart.
@@ -39,6 +44,30 @@ _LOG_RATIO = math.log(_BIN_RATIO)
 _SUMMARY_PERIOD_S = 0.1
 
 
+_heap_frozen = False
+
+
+def freeze_startup_heap() -> bool:
+    """Collect, then move every object alive now out of the collector's reach (``gc.freeze``);
+    once per process (the first call; returns True then).
+
+    Why: a full (generation 2) collection walks every tracked object with the GIL held. In the
+    simulator that is ~42 000 objects (modules, the config, the world, OpenCV and numpy
+    wrappers) and 20-30 ms, a loop stall of that size every few seconds, more often while a
+    storm of connections promotes short-lived objects (tools/loop_profile.py;
+    docs/performance.md section 7). Objects of the start-up heap live for the whole run, so
+    the collector has nothing to find among them; objects created later are collected as
+    before. Once per process: a second controller in the same process (the tests) would only
+    pay another full collection for it."""
+    global _heap_frozen
+    if _heap_frozen:
+        return False
+    _heap_frozen = True
+    gc.collect()
+    gc.freeze()
+    return True
+
+
 class LoopHealth:
     """Lateness samples of a periodic event-loop timer. ``start()`` in the loop to measure;
     :meth:`record` takes one sample (seconds) and is what the timer calls."""
@@ -46,7 +75,13 @@ class LoopHealth:
     def __init__(self, period_s: float = LOOP_HEALTH_PERIOD_S,
                  window_s: float = LOOP_HEALTH_WINDOW_S):
         self.period_s = float(period_s)
-        self._window: deque[float] = deque(maxlen=max(1, int(round(window_s / period_s))))
+        self.window_s = float(window_s)
+        # The last window_s of samples, and when each was taken. Late ticks come less often
+        # than one per period, so a count alone would reach back further than window_s (500
+        # ticks took 6-7 s under load); the count bounds the memory.
+        n = max(1, int(round(window_s / period_s)))
+        self._window: deque[float] = deque(maxlen=n)
+        self._window_t: deque[float] = deque(maxlen=n)
         self._hist = np.zeros(_BINS, np.int64)
         self.samples = 0
         self.max_ms = 0.0
@@ -73,17 +108,24 @@ class LoopHealth:
         loop = self._loop
         assert loop is not None
         now = loop.time()
-        self.record(now - self._due)
+        self.record(now - self._due, now)
         # The next tick is due one period after this one ran: a stall counts once, as one
         # late sample, not as a burst of catch-up ticks.
         self._due = now + self.period_s
         self._handle = loop.call_at(self._due, self._tick)
 
     # ---------------------------------------------------------------- samples
-    def record(self, late_s: float) -> None:
-        """One lateness sample in seconds (negative: the loop ran the timer a hair early)."""
+    def record(self, late_s: float, t: float | None = None) -> None:
+        """One lateness sample in seconds (negative: the loop ran the timer a hair early),
+        taken at ``t`` (the loop's clock; samples older than window_s then leave the
+        window). Without ``t`` the window is the last window_s / period_s samples."""
         late_ms = max(0.0, float(late_s) * 1e3)
         self._window.append(late_ms)
+        self._window_t.append(math.nan if t is None else t)
+        if t is not None:
+            while t - self._window_t[0] > self.window_s:
+                self._window.popleft()
+                self._window_t.popleft()
         k = 0 if late_ms <= _BIN_LO_MS else int(math.log(late_ms / _BIN_LO_MS) / _LOG_RATIO) + 1
         self._hist[min(k, _BINS - 1)] += 1
         self.samples += 1

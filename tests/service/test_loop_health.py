@@ -39,6 +39,18 @@ def test_run_p99_of_a_frozen_loop_is_not_capped():
     assert 2000.0 * 0.99 <= h.run_summary()["loop_stall_p99_ms"] <= 2000.0
 
 
+def test_the_window_is_the_last_window_s_when_ticks_come_late():
+    """Ticks 30 ms apart (20 ms late each) with a 100-sample, 1 s window: the window holds
+    the last second (34 samples), not the last 100 samples (3 s); an old stall leaves it."""
+    h = LoopHealth(period_s=0.01, window_s=1.0)
+    h.record(0.300, t=0.0)                              # a 300 ms stall at t = 0
+    for k in range(1, 60):
+        h.record(0.020, t=0.03 * k)                     # t = 0.03 .. 1.77 s
+    assert h.window()[0] == pytest.approx(20.0)         # the stall is over 1 s ago
+    assert len(h._window) == 34                         # t = 0.78 .. 1.77 s
+    assert h.run_summary()["loop_stall_max_ms"] == pytest.approx(300.0)   # the run keeps it
+
+
 def test_window_rate_limit_returns_the_cached_figures():
     h = LoopHealth(period_s=0.01, window_s=1.0)
     h.record(0.001)
@@ -71,3 +83,39 @@ def test_telemetry_carries_the_figures_through_json():
     assert back.loop_stall_max_ms == pytest.approx(12.345) and back.loop_stall_p99_ms == 1.5
     old = {k: v for k, v in Telemetry().to_json().items() if not k.startswith("loop_stall")}
     assert math.isnan(Telemetry.from_json(old).loop_stall_max_ms)
+
+
+def test_the_startup_heap_is_frozen_once(monkeypatch):
+    """Objects alive at the call leave the collector's generations (a full collection no
+    longer walks them); garbage made before it is collected first, not frozen; objects made
+    after it are collected as before; the second call does nothing."""
+    import gc
+    import weakref
+
+    from gimbal_vbac.service import loop_health
+
+    class Node:
+        pass
+
+    monkeypatch.setattr(loop_health, "_heap_frozen", False)
+    kept = Node()
+    dead = Node()
+    dead.self = dead                                    # a cycle: only the collector frees it
+    dead_ref = weakref.ref(dead)
+    del dead
+    try:
+        assert loop_health.freeze_startup_heap() is True
+        assert dead_ref() is None                       # collected, not frozen
+        assert gc.get_freeze_count() > 0
+        assert not any(o is kept for o in gc.get_objects())
+        later = Node()
+        later.self = later
+        later_ref = weakref.ref(later)
+        del later
+        gc.collect()
+        assert later_ref() is None                      # the collector still works
+        frozen = gc.get_freeze_count()
+        assert loop_health.freeze_startup_heap() is False
+        assert gc.get_freeze_count() == frozen
+    finally:
+        gc.unfreeze()                                   # back to the generations
