@@ -88,9 +88,12 @@ class ControlCore:
         if fit is not None and disturbance is not None and disturbance.t_s is not None:
             fit.continue_from(disturbance, np.zeros(3) if offset is None else offset)
 
-    def commanded(self, t_write_s: float) -> None:
-        """The current setpoint was written to the link at ``t_write_s`` (feeds the servo model)."""
-        t_act = self.servo.command(t_write_s, self.q_sent, self.q_rate)
+    def commanded(self, t_write_s: float, q_rad=None, rate_rad_s=None) -> None:
+        """The current setpoint -- or ``q_rad`` and ``rate_rad_s``, what was sent, when the
+        core may have moved on since it was computed -- was written to the link at
+        ``t_write_s`` (feeds the servo model)."""
+        t_act = self.servo.command(t_write_s, self.q_sent if q_rad is None else q_rad,
+                                   self.q_rate if rate_rad_s is None else rate_rad_s)
         hook = getattr(self.law_impl, "commanded", None)
         if hook is not None:
             _, q, rate, _ = self.servo.last_command   # the floats the servo model keeps

@@ -139,11 +139,16 @@ class FeedforwardLaw:
         self.estimate_timing = ff.estimate_timing
         was_enabled, self.guard_enabled = self.guard_enabled, ff.guard
         model = TimingModel.of(ff)
-        if model == self._ff_model and ff.guard == was_enabled:
-            return        # gains or the filter only: the guard's arm and its history stay
-        self.config_model = self._ff_model = model
-        self.estimator.latency_s, self.estimator.lag_s = ff.camera_latency_s, ff.servo_lag_s
-        self.estimator.second_order = ff.servo_natural_hz is not None
+        if model == self._ff_model:
+            if ff.guard == was_enabled:
+                return    # gains or the filter only: the guard's arm and its history stay
+            model = self.config_model   # the guard toggled alone: the model running stays
+        else:
+            # a new timing from the operator (it replaces a plant file's per-servo model)
+            self.config_model = self._ff_model = model
+            self.estimator.latency_s, self.estimator.lag_s = ff.camera_latency_s, ff.servo_lag_s
+            self.estimator.second_order = ff.servo_natural_hz is not None
+        self._restart_estimate()
         if not ff.guard:
             self.guard = TrialGuard(self.FULL, model)
         elif not was_enabled:                       # switched on: as a new law starts
@@ -168,8 +173,15 @@ class FeedforwardLaw:
         est.delays_s = [model.latency_s + j.delay_s for j in model.responses()]
         est.lags_s = [j.equivalent_lag_s for j in model.responses()]
         est.orders = [j.natural_hz is not None for j in model.responses()]
+        self._restart_estimate()
         self.guard = TrialGuard(self.FULL, model)
         self._apply_pending = True
+
+    def _restart_estimate(self) -> None:
+        """A new starting model: an evaluation in progress (scored around the old one) and a
+        move it proposed are dropped."""
+        self._evaluation = None
+        self.estimator._pending = [None] * 3
 
     def reset(self, q_cmd_rad: np.ndarray) -> None:
         self.disturbance.reset(q_cmd_rad)     # q*, its rate q_dot* (rad/s) and acceleration

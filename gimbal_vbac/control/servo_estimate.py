@@ -138,6 +138,9 @@ class ServoEstimate:
         if self._grid is None or margin_s <= 0:
             return 0.0
         t0, period = self._grid
+        # (a short servo period leaves no room for the margin: at most a quarter of it, so a
+        # held setpoint lands half a period from the next instant)
+        margin_s = min(margin_s, 0.25 * period)
         arrival = t_write_s + self.transport_s
         # the compute instant nearest the arrival
         k = round((arrival + self.lead_s - t0) / period)
@@ -240,7 +243,7 @@ class ServoEstimate:
     @property
     def last_command(self) -> tuple:
         """The newest command as kept: (t_act, q, rate, moving), q and rate 3-tuples of floats
-        (the reset's state has 6 entries in q)."""
+        (the reset's state has 9 entries in q)."""
         return self._cmds[-1]
 
     def _held_target(self, t_p: float) -> tuple:

@@ -588,7 +588,8 @@ class Controller:
                 sent = self.link.send_joint_targets(out.q_cmd_rad, out.q_rate_rad_s)
         t_write = self.clock.now()
         if sent:
-            self.core.commanded(t_write)
+            # what went out (a command run during the hold-off may have reset the core)
+            self.core.commanded(t_write, out.q_cmd_rad, out.q_rate_rad_s)
             self._last_sent_q = out.q_cmd_rad
         w3 = time.perf_counter()
         latency_ms = (t_write - frame.t_capture_s) * 1e3
@@ -797,10 +798,12 @@ class Controller:
         the core's servo estimate, and the config the modes and clock sync read (the modes'
         horizon reads it per frame; a mode controller already built keeps the filter_hz of
         its disturbance fit until the next mode starts)."""
-        ff = dataclasses.replace(self.cfg.control.feedforward, **args)
+        before = self.cfg.control.feedforward
+        ff = dataclasses.replace(before, **args)
         self.cfg = self.modes.cfg = replace_in(self.cfg, "control.feedforward", ff)
         self.core.servo.delay_s = ff.actuation_delay_s
-        if {"camera_latency_s", "servo_lag_s", "servo_natural_hz", "servo_damping"} & args.keys():
+        if any(getattr(ff, k) != getattr(before, k) for k in
+               ("camera_latency_s", "servo_lag_s", "servo_natural_hz", "servo_damping")):
             # a new timing from the operator (a gain alone must not replace a plant file's
             # per-servo model with the section's one response)
             self.core.camera_latency_s = ff.camera_latency_s

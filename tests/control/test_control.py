@@ -466,3 +466,21 @@ def test_write_holdoff_keeps_arrivals_off_the_firmwares_compute_instant():
         nearest = round((arrival + 0.001) / 0.02) * 0.02 - 0.001
         assert abs(arrival - nearest) >= 0.0008 - 1e-12
     assert m.write_holdoff_s(0.0183, 0.0) == 0.0
+
+
+
+def test_write_holdoff_margin_is_at_most_a_quarter_of_a_short_period():
+    """At 400 Hz (2.5 ms periods) a 1.5 ms margin would cover every arrival: it is capped at a
+    quarter period, so a held setpoint lands clear of both compute instants around it."""
+    m = ServoEstimate(np.zeros(3), 0.0, delay_s=0.01, lag_s=0.02)
+    m.set_period_grid(0.0, 0.0025, 0.0005)
+    cap = 0.25 * 0.0025
+    held = 0
+    for t_write in np.linspace(0.01, 0.02, 401):
+        hold = m.write_holdoff_s(float(t_write), 0.0015)
+        held += hold > 0
+        assert hold < 2 * cap + 1e-12
+        arrival = t_write + hold + 0.0005
+        k = round((arrival + 0.001) / 0.0025)
+        assert abs(arrival - (k * 0.0025 - 0.001)) >= cap - 1e-12
+    assert 0.4 < held / 401 < 0.6          # 2 cap / period of the arrivals wait

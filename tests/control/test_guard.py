@@ -222,6 +222,16 @@ def test_live_tuning_keeps_a_plant_files_per_servo_model():
     guard = law.guard
     law.set_params(dataclasses.replace(ff, correction_gain=25.0))
     assert law.guard is guard and law.config_model == model and law.correction_gain == 25.0
+    # the guard switched off and on keeps it too (the model, not the section's one response)
+    law.set_params(dataclasses.replace(ff, correction_gain=25.0, guard=False))
+    assert law.config_model == model and law.guard.arm.model == model
+    law.set_params(dataclasses.replace(ff, correction_gain=25.0))
+    assert law.config_model == model and law.guard.arm.model == model
+    # an evaluation of the timing in progress is dropped with a new starting model
+    law._evaluation = iter([None, None, True])
+    law.estimator._pending = [(0.05, 0.02, False)] * 3
+    law.set_timing_model(model)
+    assert law._evaluation is None and law.estimator._pending == [None] * 3
     # a new timing from the operator replaces it
     law.set_params(dataclasses.replace(ff, servo_lag_s=0.03))
     assert law.config_model == TimingModel(ff.camera_latency_s, 0.03) and law.guard is not guard
