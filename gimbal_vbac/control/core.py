@@ -238,7 +238,6 @@ class ControlCore:
     def _through_play(self, q_new: list) -> np.ndarray:
         half = self.servo._half_play
         out = []
-        w = self.wrist
         for j in range(3):
             q, h = q_new[j], half[j]
             d, ref = self._play_dir[j], self._play_ref[j]
@@ -250,7 +249,7 @@ class ControlCore:
             elif d <= 0 and q > ref + eps:
                 d, ref = 1, q
             self._play_dir[j], self._play_ref[j] = d, ref
-            out.append(min(max(q + d * h, float(w.lower_rad[j])), float(w.upper_rad[j])))
+            out.append(min(max(q + d * h, self.lower_list[j]), self.upper_list[j]))
         return np.array(out)
 
 

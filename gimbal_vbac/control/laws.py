@@ -314,9 +314,6 @@ class FeedforwardLaw:
             # first frames of a trial without a rate estimate, a transient that is no fault of
             # the arm being judged. (Nor does a level change touch the fit: q* is measured.)
             arm.model.apply(core)
-        self._event(t, before, arm, why)
-
-    def _event(self, t: float, before, arm, why: str) -> None:
         self.guard_event_count += 1
         self.guard_events.append((t, before.describe(self.LEVELS), arm.describe(self.LEVELS), why))
         del self.guard_events[:-self.MAX_EVENTS]

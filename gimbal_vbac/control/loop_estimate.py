@@ -208,7 +208,8 @@ class LoopEstimator:
             yield False
             return
         data = self._snapshot()
-        # the box nets and each joint's estimate (so that it is scored), then finer passes
+        # the box nets and each joint's estimate (so that it is scored), then a fine pass per
+        # joint
         lat = np.unique(np.clip(np.concatenate([self.BOX_LATENCIES_S, self.delays_s]),
                                 *self.latency_range_s))
         lag = np.unique(np.clip(np.concatenate([self.BOX_LAGS_S, self.lags_s]),
@@ -222,19 +223,18 @@ class LoopEstimator:
         curs, bests = [], []
         for j in range(3):
             s_j = scores[..., j]
-            # the current estimate is on the net (its factors of 1)
+            # the current estimate is on the net (added to it above)
             cur = float(s_j[int(np.argmin(np.abs(lat - self.delays_s[j]))),
                             int(np.argmin(np.abs(lag - self.lags_s[j]))), int(self.orders[j])])
             jj, kk, f = np.unravel_index(int(np.argmin(s_j)), s_j.shape)
             best, lat_j, lag_j = float(s_j[jj, kk, f]), float(lat[jj]), float(lag[kk])
             # a finer pass around the best (the box nets' steps are 15-47 %)
-            for factors in (self.FINE_FACTORS,):
-                fine_lat = np.unique(np.clip(lat_j * np.array(factors), *self.latency_range_s))
-                fine_lag = np.unique(np.clip(lag_j * np.array(factors), *self.lag_range_s))
-                yield None
-                fine = self.joint_scores(grid, fine_lat, fine_lag, lead_s, joint=j, data=data)
-                if fine is None:
-                    break
+            fine_lat = np.unique(np.clip(lat_j * np.array(self.FINE_FACTORS),
+                                         *self.latency_range_s))
+            fine_lag = np.unique(np.clip(lag_j * np.array(self.FINE_FACTORS), *self.lag_range_s))
+            yield None
+            fine = self.joint_scores(grid, fine_lat, fine_lag, lead_s, joint=j, data=data)
+            if fine is not None:
                 fine_j = fine[:, :, f]
                 fj, fk = np.unravel_index(int(np.argmin(fine_j)), fine_j.shape)
                 if fine_j[fj, fk] < best:

@@ -71,6 +71,12 @@ def exact_mean(values) -> float:
     return first if all(v == first for v in values) else sum(values) / len(values)
 
 
+def _lag_transition(h: float, tau: float) -> tuple:
+    """A first-order lag's step over h seconds as a second-order transition (phi00, 0, 0, 0):
+    the rate is not a state."""
+    return (math.exp(-h / tau) if tau > 0 else 0.0, 0.0, 0.0, 0.0)
+
+
 def _lag_step(x: float, r: float, b: float, h: float, tau: float) -> float:
     """A first-order lag (time constant tau, s) from x over h seconds, following the ramp
     r + b t (b 0: a step to r)."""
@@ -310,12 +316,11 @@ class ServoEstimate:
             so = self._second_order_phis(h)
         else:
             if tau0 == tau1 == tau2:                  # one first-order lag (the config's)
-                phi = (math.exp(-h / tau0) if tau0 > 0 else 0.0, 0.0, 0.0, 0.0)
+                phi = _lag_transition(h, tau0)
                 return (phi, phi, phi)
             so = (None, None, None)
-        return (so[0] or (math.exp(-h / tau0) if tau0 > 0 else 0.0, 0.0, 0.0, 0.0),
-                so[1] or (math.exp(-h / tau1) if tau1 > 0 else 0.0, 0.0, 0.0, 0.0),
-                so[2] or (math.exp(-h / tau2) if tau2 > 0 else 0.0, 0.0, 0.0, 0.0))
+        return (so[0] or _lag_transition(h, tau0), so[1] or _lag_transition(h, tau1),
+                so[2] or _lag_transition(h, tau2))
 
     def _second_order_phis(self, h: float) -> tuple:
         key = round(h, 7)

@@ -27,6 +27,8 @@ import yaml
 
 from .. import config as _config
 from ..config import Config, opt, read_small_text, replace_in
+from ..control.guard import TimingModel
+from ..control.servo_estimate import JointResponse
 from ..fileio import atomic_write
 
 __all__ = ["ServoFit", "ServosFit", "PlantFile", "PlantFileError", "load_plant_file",
@@ -233,14 +235,9 @@ def _close(a, b) -> bool:
 
 # ---- using it ----------------------------------------------------------------------------
 
-PLAY_FROM_FIT = True     # the law compensates the play identify measured (ControlCore)
-
-
 def plant_timing_model(pf: PlantFile):
     """The law's timing model with one response and delay per servo, from the servos' own
     fits (a servo not identified gets the file's mean response and no delay of its own)."""
-    from ..control.guard import TimingModel
-    from ..control.servo_estimate import JointResponse
     second = pf.response == "second_order"
     mean = JointResponse(pf.servo_lag_s, pf.servo_natural_hz if second else None,
                          pf.servo_damping if second and pf.servo_damping else 0.75)
@@ -254,7 +251,7 @@ def plant_timing_model(pf: PlantFile):
         joints.append(JointResponse(fit.lag_s, fit.natural_hz if so else None,
                                     fit.damping if so else 0.75,
                                     fit.delay_s - pf.camera_latency_s,
-                                    math.radians(fit.backlash_deg) if PLAY_FROM_FIT else 0.0))
+                                    math.radians(fit.backlash_deg)))   # compensated: ControlCore
     return TimingModel.per_joint(pf.camera_latency_s, joints)
 
 
