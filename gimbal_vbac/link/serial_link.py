@@ -710,19 +710,19 @@ class SerialLink:
             conn.port.write(b"\x00")
         except OSError as exc:
             conn.mark_lost(f"write failed: {exc.strerror or exc}")
-        while True:
-            left = deadline - time.monotonic()
-            if left <= 0:
-                break
-            try:
-                reply = await self._request(conn, P.Hello(P.PROTOCOL_VERSION),
-                                            min(HELLO_RETRY_S, left))
-            except asyncio.TimeoutError:
-                if conn.lost.is_set():
-                    break
-                continue
-            except LinkError:
-                break
+        # Every HELLO sent stays answerable until the handshake ends: a reply slower than the
+        # retry period (a blocked USB endpoint, PROTOCOL.md §1; a slow simulator) still counts.
+        sent: list[asyncio.Future] = []
+        try:
+            reply = await self._hello_reply(conn, deadline, sent)
+        finally:
+            for fut in sent:
+                if not fut.done():
+                    fut.cancel()
+            for seq, (_, f, _) in list(conn.pending.items()):
+                if f in sent:
+                    del conn.pending[seq]
+        if reply is not None:
             if isinstance(reply, P.Nak):
                 raise LinkError(f"{conn.port.name}: firmware rejected HELLO: {reply.reason}")
             if reply.protocol_version != P.PROTOCOL_VERSION:
@@ -742,6 +742,25 @@ class SerialLink:
         # The 1.0 formatting keeps "2.0 s" for the default; the message is one line.
         raise LinkError(f"no HELLO_REPLY from {conn.port.name} within {timeout_s:.1f} s — is "
                         f"the gimbal firmware flashed?{detail}")
+
+    async def _hello_reply(self, conn: _Connection, deadline: float,
+                           sent: list[asyncio.Future]) -> Optional[P.Message]:
+        """The first reply to any HELLO of this handshake (one more sent every HELLO_RETRY_S),
+        or None when the deadline (time.monotonic()) passes or the port is lost."""
+        while (left := deadline - time.monotonic()) > 0 and not conn.lost.is_set():
+            try:
+                sent.append(conn.enqueue(P.Hello(P.PROTOCOL_VERSION), want_reply=True))
+            except LinkError:
+                return None
+            done, _ = await asyncio.wait(sent, timeout=min(HELLO_RETRY_S, left),
+                                         return_when=asyncio.FIRST_COMPLETED)
+            for fut in done:
+                if fut.exception() is None:
+                    return fut.result()
+            if done:                   # failed with the port (LinkError): lost
+                return None
+            self._stats.reply_timeouts += 1
+        return None
 
     async def _setup(self, conn: _Connection, hello: P.HelloReply) -> None:
         action = P.FailsafeAction.BY_NAME[self.cfg.failsafe_action]

@@ -225,17 +225,33 @@ class PulseEvent:
     last_rise_ms: float | None = None   # "off": when the last pulse started (simulated ms)
 
 
+# Wall-clock bound on one answer of the harness's clock: beyond it simavr is stuck, not slow.
+HARNESS_STUCK_S = 30.0
+
+
 class Harness:
-    """build/harness running the UART firmware; collects the pin measurements it prints."""
+    """build/harness running the UART firmware; collects the pin measurements it prints.
+
+    The tests wait on the firmware's (simulated) clock, never on the wall clock: on a loaded
+    machine simavr runs slower than real time (in CI it was seen at a fifth of it), and a
+    wait of 0.5 s on the wall clock is then 0.1 s for the firmware. The harness never runs
+    faster than real time to catch up, so a host silence is never longer for the firmware
+    than the host made it. GIMBAL_FIL_SPEED (default 1) caps simavr at that fraction of real
+    time: `GIMBAL_FIL_SPEED=0.1 pytest tests/firmware` runs these tests as the slowest machine
+    would."""
 
     def __init__(self, elf: Path, *args: str):
-        self.proc = subprocess.Popen([str(BUILD / "harness"), *args, str(elf)],
+        speed = os.environ.get("GIMBAL_FIL_SPEED", "1")
+        self.proc = subprocess.Popen([str(BUILD / "harness"), "-s", speed, *args, str(elf)],
                                      stdout=subprocess.PIPE, stdin=subprocess.PIPE,
                                      stderr=subprocess.STDOUT, text=True, bufsize=1)
         self.pty = None
         self.events: list[PulseEvent] = []
         self.lines: list[str] = []
         self._lock = threading.Lock()
+        self._clock = threading.Condition(self._lock)
+        self._now_ms: float | None = None
+        self._now_count = 0
         deadline = time.monotonic() + 10.0
         while time.monotonic() < deadline:
             line = self.proc.stdout.readline()
@@ -267,12 +283,49 @@ class Harness:
             with self._lock:
                 self.lines.append(line)
                 f = line.split()
-                if f[:1] == ["pulse"] and len(f) >= 4:
+                if f[:1] == ["now"]:
+                    self._now_ms = float(f[1])
+                    self._now_count += 1
+                    self._clock.notify_all()
+                elif f[:1] == ["pulse"] and len(f) >= 4:
                     if f[2] == "off":
                         self.events.append(PulseEvent(int(f[1]), None, float(f[3]),
                                                       float(f[4])))
                     else:
                         self.events.append(PulseEvent(int(f[1]), int(f[2]), float(f[4])))
+
+    def sim_ms(self) -> float:
+        """The simulated time now (ms), asked of the harness: when this returns, every line
+        the harness printed before it (pulses, resets, rx0) has been read."""
+        with self._clock:
+            count = self._now_count
+        self.command("now")
+        with self._clock:
+            if not self._clock.wait_for(lambda: self._now_count > count, HARNESS_STUCK_S) \
+                    and self._now_count == count:
+                raise AssertionError(f"simavr harness stuck: no clock answer in "
+                                     f"{HARNESS_STUCK_S} s:\n" + "\n".join(self.lines[-20:]))
+            return self._now_ms
+
+    def wait_sim(self, ms: float) -> None:
+        """Let ms of the firmware's time pass (at least)."""
+        t_end = self.sim_ms() + ms
+        while (left := t_end - self.sim_ms()) > 0:
+            # simavr runs at most at real time: sleeping what is left never overshoots much
+            time.sleep(max(0.002, left / 1000.0))
+
+    def wait_for(self, ready, within_ms: float, what: str):
+        """Poll ready() until it is true (returns its value), failing with `what` when ms of
+        the firmware's time pass first."""
+        t_end = self.sim_ms() + within_ms
+        while True:
+            now = self.sim_ms()             # before ready(): the lines up to now are in
+            got = ready()
+            if got:
+                return got
+            if now >= t_end:
+                raise AssertionError(f"{what} (within {within_ms:.0f} ms of firmware time)")
+            time.sleep(0.01)
 
     def pulses(self, ch: int) -> list[PulseEvent]:
         with self._lock:
@@ -283,7 +336,7 @@ class Harness:
         return ev[-1].width_cycles if ev else None
 
     def command(self, line: str) -> None:
-        """A harness command on its stdin (reset, power, reset_after_eeprom K)."""
+        """A harness command on its stdin (reset, power, reset_after_eeprom K, now)."""
         self.proc.stdin.write(line + "\n")
         self.proc.stdin.flush()
 
@@ -298,11 +351,13 @@ class Harness:
 
 
 class RawLink:
-    """Minimal request/reply client on gimbal_vbac.link.protocol (the FIL test drives bytes)."""
+    """Minimal request/reply client on gimbal_vbac.link.protocol (the FIL test drives bytes);
+    its timeouts are in the firmware's time (the harness's clock)."""
 
-    def __init__(self, path: str):
+    def __init__(self, harness: Harness):
         import serial    # pyserial, a package dependency
-        self.port = serial.Serial(path, 115200, timeout=0, exclusive=True)
+        self.harness = harness
+        self.port = serial.Serial(harness.pty, 115200, timeout=0, exclusive=True)
         self.decoder = P.FrameDecoder()
         self.seq = 0
         self.inbox: list[tuple[P.WireFrame, float]] = []
@@ -322,16 +377,24 @@ class RawLink:
                 if isinstance(item, P.WireFrame):
                     self.inbox.append((item, now))
 
-    def request(self, msg: P.Message, timeout: float = 1.0) -> P.Message:
-        seq = self.send(msg)
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
+    def reply(self, seq: int, timeout: float = 1.0) -> P.Message:
+        """The reply to the frame sent with seq; timeout: seconds of firmware time."""
+        t_end = self.harness.sim_ms() + timeout * 1000.0
+        while True:
             for i, (fr, _) in enumerate(self.inbox):
                 if fr.seq == seq:
                     del self.inbox[i]
                     return P.decode_message(fr)
-            self._pump(min(0.05, max(0.0, deadline - time.monotonic())))
-        raise AssertionError(f"no reply to {msg!r} (seq {seq}) within {timeout} s")
+            self._pump(0.02)
+            if not any(fr.seq == seq for fr, _ in self.inbox) and \
+                    self.harness.sim_ms() >= t_end:
+                self._pump(0.0)
+                if not any(fr.seq == seq for fr, _ in self.inbox):
+                    raise AssertionError(f"no reply to seq {seq} within {timeout} s of "
+                                         f"firmware time")
+
+    def request(self, msg: P.Message, timeout: float = 1.0) -> P.Message:
+        return self.reply(self.send(msg), timeout)
 
     def drain(self) -> list[P.Message]:
         self._pump(0.0)
@@ -350,25 +413,27 @@ def _status(link: RawLink) -> P.Status:
 
 
 def _stream(link: RawLink, offsets, duration_s: float, period_s: float = 0.02) -> list[P.Message]:
-    """Send SET_TARGETS at ~50 Hz for duration_s; return any replies (NAKs) that came back."""
+    """Send SET_TARGETS at 50 Hz of firmware time for duration_s (firmware time); return any
+    replies (NAKs) that came back."""
     replies = []
-    end = time.monotonic() + duration_s
-    while time.monotonic() < end:
+    t_end = link.harness.sim_ms() + duration_s * 1000.0
+    while link.harness.sim_ms() < t_end:
         link.send(P.SetTargets(tuple(offsets)))
-        time.sleep(period_s)
+        link.harness.wait_sim(period_s * 1000.0)
         replies += link.drain()
     return replies
 
 
 def _wait_width(h: Harness, ch: int, cycles: int, timeout: float = 2.0) -> int:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
+    """The pin's width once it is within a microsecond of cycles; timeout: firmware seconds."""
+    def near():
         w = h.last_width(ch)
-        if w is not None and abs(w - cycles) <= CYCLES_PER_US:
-            return w
-        time.sleep(0.02)
-    raise AssertionError(f"pin {ch}: width {h.last_width(ch)} cycles, expected {cycles} "
-                         f"+- {CYCLES_PER_US}; events {h.pulses(ch)[-5:]}")
+        return w if w is not None and abs(w - cycles) <= CYCLES_PER_US else None
+    try:
+        return h.wait_for(near, timeout * 1000.0, f"pin {ch}: width not {cycles} cycles")
+    except AssertionError as e:
+        raise AssertionError(f"{e}: width {h.last_width(ch)} cycles, expected {cycles} "
+                             f"+- {CYCLES_PER_US}; events {h.pulses(ch)[-5:]}") from None
 
 
 @pytest.fixture
@@ -383,7 +448,7 @@ def harness(avr_builds):
 def test_firmware_in_the_loop(harness: Harness):
     """Handshake, enable, slew-limited streaming measured on the OC1A/B/C pins, failsafe after
     host silence (latched), clear without jump, release failsafe stops the pulses."""
-    link = RawLink(harness.pty)
+    link = RawLink(harness)
     try:
         link.port.write(b"\x00")                     # flush, as the host link does
         hello = link.request(P.Hello(P.PROTOCOL_VERSION), timeout=2.0)
@@ -396,7 +461,7 @@ def test_firmware_in_the_loop(harness: Harness):
 
         st = _status(link)
         assert st.pulses_ticks == (3000, 3000, 3000) and not st.flags & P.STATUS_ENABLED
-        time.sleep(0.1)
+        harness.wait_sim(100)
         assert all(not harness.pulses(ch) for ch in range(3)), "pulses before ENABLE"
 
         assert link.request(P.Enable()) == P.Ack(P.Enable.TYPE)
@@ -420,26 +485,18 @@ def test_firmware_in_the_loop(harness: Harness):
                 f"pin {ch} jumped: widths {ws}"
         assert len(harness.pulses(0)) >= 1000 // DEFAULT_STEP_TICKS   # it took several periods
 
-        # Host silence: 150 ms is within the 250 ms timeout, 150 + 320 ms is not. Judged on
-        # the firmware's clock (a loaded machine lets simavr fall behind and catch up faster
-        # than real time): the last host frame was the GET_STATUS above.
+        # Host silence (on the firmware's clock; the last host frame was the GET_STATUS above):
+        # 150 ms is within the 250 ms timeout, a further 320 ms is not.
         u0 = st.uptime_ms
-        time.sleep(0.15)
+        harness.wait_sim(150)
         st = _status(link)
-        if st.uptime_ms - u0 <= 248:
-            assert not st.flags & P.STATUS_FAILSAFE, "failsafe before the 250 ms timeout"
+        assert st.uptime_ms - u0 < 248, f"the host was silent {st.uptime_ms - u0} ms, not 150"
+        assert not st.flags & P.STATUS_FAILSAFE, "failsafe before the 250 ms timeout"
         held = st.pulses_ticks
-        # 320 ms of silence on the wall clock; when simavr ran slower than real time and the
-        # firmware saw less than 260 ms of it, be silent again for longer (the status request
-        # was host traffic: the timeout starts over)
-        silence, u_prev = 0.32, st.uptime_ms
-        for _ in range(5):
-            time.sleep(silence)
-            st = _status(link)
-            if st.uptime_ms - u_prev >= 260:
-                break
-            silence, u_prev = 2 * silence, st.uptime_ms
-        assert st.uptime_ms - u_prev >= 260, "simavr ran too slow for the failsafe check"
+        u_prev = st.uptime_ms                    # the status request was host traffic
+        harness.wait_sim(320)
+        st = _status(link)
+        assert st.uptime_ms - u_prev >= 260
         assert st.flags & P.STATUS_FAILSAFE and st.flags & P.STATUS_ENABLED   # hold: enabled
         assert st.pulses_ticks == held
         # Latched: setpoints are refused until CLEAR_FAILSAFE, also after traffic resumes.
@@ -471,7 +528,7 @@ def test_firmware_in_the_loop(harness: Harness):
             P.Ack(P.SetFailsafe.TYPE)
         link.send(P.SetTargets((1000, -600, 200), 5))
         t_last_frame = _status(link).uptime_ms
-        time.sleep(0.45)                                  # past hold_ms, before release_ms
+        harness.wait_sim(450)                             # past hold_ms, before release_ms
         moving = [e for e in harness.pulses(0) if e.width_cycles is not None]
         last_change = moving[-1]
         assert last_change.width_cycles < 4000 * CYCLES_PER_TICK - 16, "move not under way"
@@ -484,14 +541,7 @@ def test_firmware_in_the_loop(harness: Harness):
         print(f"hold failsafe (stage 1) latched {lo:.1f}..{hi:.1f} ms after the last host frame "
               f"(hold_ms 250)")
         assert lo <= 250 <= hi, (lo, hi)
-        time.sleep(0.35)
-        deadline = time.monotonic() + 1.0
-        while time.monotonic() < deadline and \
-                not all(harness.pulses(ch) and harness.pulses(ch)[-1].width_cycles is None
-                        for ch in range(3)):
-            time.sleep(0.02)
-        assert all(harness.pulses(ch)[-1].width_cycles is None for ch in range(3)), \
-            "pulses still running after a release failsafe"
+        _wait_off(harness)                                # release_ms 600 after the frame
         # Bracket as for stage 1, from the start of the last pulse of all.
         last_rise = max(harness.pulses(ch)[-1].last_rise_ms for ch in range(3))
         u_release = last_rise - harness.timer1_ms() + 20 - 1
@@ -529,29 +579,31 @@ async def test_firmware_in_the_loop_with_the_host_link(harness: Harness):
     cfg = SerialConfig(port=harness.pty, handshake_timeout_s=2.0, heartbeat_interval_s=0.05,
                        status_interval_s=0.1, hold_ms=300, release_ms=300,
                        failsafe_action="home")
-    link = SerialLink(cfg, servos)
+    # The link's reply timeout (0.5 s) is on the wall clock, as it must be on the board; here
+    # simavr may run at a fraction of real time, so it gets ten times that (the timeouts
+    # themselves are tested against the simulated firmware in tests/link).
+    link = SerialLink(cfg, servos, reply_timeout_s=5.0)
     hello = await link.connect()
     try:
         assert hello.protocol_version == 3 and link.stats().fw_version == "0.4.0"
         await link.enable()
         q = np.radians([5.0, 95.0, -2.5])          # offsets +100, +100, -50 ticks
         want = (3040 + 100, 3000 + 100, 3000 - 50)
-        for _ in range(25):
-            assert link.send_joint_targets(q)
-            await asyncio.sleep(0.02)
+        for _ in range(25):           # 50 Hz of firmware time (the link's own timers run on
+            assert link.send_joint_targets(q)              # the wall clock meanwhile)
+            await asyncio.to_thread(harness.wait_sim, 20)
         st = await link.get_status()
         assert st.pulses_ticks == want and st.enabled and not st.failsafe
         assert st.crc_errors == st.framing_errors == st.dropped == st.out_of_order == 0
         for ch, t in enumerate(want):
             assert abs(harness.last_width(ch) - t * CYCLES_PER_TICK) <= CYCLES_PER_US
-        assert 0 < await link.ping(b"fil") < 0.5
+        assert 0 < await link.ping(b"fil") < link.reply_timeout_s
     finally:
         await link.close()
     n_before = [len(harness.pulses(ch)) for ch in range(3)]
-    await asyncio.sleep(0.3 + 0.2)             # hold_ms = release_ms, then a few quarter-speed steps
     centre = (3040, 3000, 3000)
-    for ch in range(3):
-        _wait_width(harness, ch, centre[ch] * CYCLES_PER_TICK)
+    for ch in range(3):       # hold_ms = release_ms 300 ms, then a few quarter-speed steps
+        _wait_width(harness, ch, centre[ch] * CYCLES_PER_TICK, timeout=1.5)
         ws = [want[ch] * CYCLES_PER_TICK] + \
             [e.width_cycles for e in harness.pulses(ch)[n_before[ch]:]]
         steps = [abs(b - a) for a, b in zip(ws, ws[1:])]
@@ -559,13 +611,16 @@ async def test_firmware_in_the_loop_with_the_host_link(harness: Harness):
             f"pin {ch}: home failsafe faster than quarter speed: {ws}"
 
 
+def _outputs_off(h: Harness) -> bool:
+    return all(h.pulses(ch) and h.pulses(ch)[-1].width_cycles is None for ch in range(3))
+
+
 def _wait_off(h: Harness, timeout: float = 1.0) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if all(h.pulses(ch) and h.pulses(ch)[-1].width_cycles is None for ch in range(3)):
-            return
-        time.sleep(0.02)
-    raise AssertionError(f"pulses still running: {[h.pulses(ch)[-2:] for ch in range(3)]}")
+    """All three outputs stopped within timeout seconds of firmware time."""
+    try:
+        h.wait_for(lambda: _outputs_off(h), timeout * 1000.0, "pulses still running")
+    except AssertionError as e:
+        raise AssertionError(f"{e}: {[h.pulses(ch)[-2:] for ch in range(3)]}") from None
 
 
 def test_preset_pulses_then_enable_starts_at_the_preset_widths(harness: Harness):
@@ -573,7 +628,7 @@ def test_preset_pulses_then_enable_starts_at_the_preset_widths(harness: Harness)
     nothing is output; after ENABLE the pins show the preset widths from the first pulse on
     (not the centres), and a setpoint is approached one slew step per period from there --
     also a SET_TARGETS sent right behind the ENABLE. Refused while enabled (NAK 4)."""
-    link = RawLink(harness.pty)
+    link = RawLink(harness)
     step = DEFAULT_STEP_TICKS * CYCLES_PER_TICK + 4
     try:
         link.port.write(b"\x00")
@@ -582,11 +637,11 @@ def test_preset_pulses_then_enable_starts_at_the_preset_widths(harness: Harness)
         assert link.request(P.PresetPulses((600, -400, 250))) == P.Ack(P.PresetPulses.TYPE)
         st = _status(link)
         assert st.pulses_ticks == preset and not st.enabled
-        time.sleep(0.1)
+        harness.wait_sim(100)
         assert all(not harness.pulses(ch) for ch in range(3)), "pulses while disabled"
 
         assert link.request(P.Enable()) == P.Ack(P.Enable.TYPE)
-        time.sleep(0.15)                            # ~7 periods
+        harness.wait_sim(150)                       # ~7 periods
         for ch in range(3):
             ev = harness.pulses(ch)                 # the harness reports width changes only
             assert len(ev) == 1, f"pin {ch}: the width changed after ENABLE: {ev}"
@@ -611,11 +666,7 @@ def test_preset_pulses_then_enable_starts_at_the_preset_widths(harness: Harness)
         assert link.request(P.PresetPulses((800, 800, -800))) == P.Ack(P.PresetPulses.TYPE)
         seq = link.send(P.Enable())
         link.send(P.SetTargets((0, 0, 0)))
-        deadline = time.monotonic() + 2.0
-        while time.monotonic() < deadline and not any(fr.seq == seq for fr, _ in link.inbox):
-            link._pump(0.05)
-        (fr,) = [fr for fr, _ in link.inbox if fr.seq == seq]
-        assert P.decode_message(fr) == P.Ack(P.Enable.TYPE)
+        assert link.reply(seq) == P.Ack(P.Enable.TYPE)
         link.inbox.clear()
         for ch in range(3):
             _wait_width(harness, ch, 3000 * CYCLES_PER_TICK)
@@ -643,7 +694,7 @@ def test_watchdog_resets_a_hung_loop_and_the_next_boot_names_it(avr_builds):
     _require("the watchdog test in simavr", _missing_sim())
     _make("sim", "uart-hangtest")
     h = Harness(BUILD / "gimbal_fw_uart_hang.elf", "-b")
-    link = RawLink(h.pty)
+    link = RawLink(h)
     try:
         hello = link.request(P.Hello(P.PROTOCOL_VERSION), timeout=2.0)
         assert isinstance(hello, P.HelloReply)
@@ -651,19 +702,18 @@ def test_watchdog_resets_a_hung_loop_and_the_next_boot_names_it(avr_builds):
         assert link.request(P.Enable()) == P.Ack(P.Enable.TYPE)
         for _ in range(10):
             link.send(P.SetTargets((400, 0, 0)))
-            time.sleep(0.02)
-        deadline = time.monotonic() + 3.0
-        while not h.resets() and time.monotonic() < deadline:
-            time.sleep(0.05)
-        (t_reset, *_) = h.resets() or [None]
-        assert t_reset is not None, "no watchdog reset:\n" + "\n".join(h.lines[-20:])
+            h.wait_sim(20)
+        try:
+            (t_reset, *_) = h.wait_for(h.resets, 1500, "no watchdog reset")
+        except AssertionError as e:
+            raise AssertionError(f"{e}:\n" + "\n".join(h.lines[-20:])) from None
         # hang at 600 ms of firmware time (the first main loop pass after it), watchdog
         # interrupt + reset 2 x 125 ms (simavr's WDT oscillator model, like the chip's, is
         # nominal)
         t_hang = 600 + h.timer1_ms()
         print(f"watchdog reset {t_reset - t_hang:.1f} ms after the hang")
         assert 250 * 0.8 <= t_reset - t_hang <= 250 * 1.3
-        time.sleep(0.1)
+        h.wait_sim(100)
         for ch in range(3):
             ev = h.pulses(ch)
             assert ev and ev[-1].width_cycles is None, f"pin {ch} still pulsing after reset"
@@ -683,13 +733,13 @@ def test_watchdog_resets_a_hung_loop_and_the_next_boot_names_it(avr_builds):
 def test_reset_and_power_cycle_give_new_boot_ids_and_their_causes(harness: Harness):
     """Without a bootloader MCUSR tells the cause; a power cycle (RAM lost: random bytes in the
     harness) counts a cold boot in EEPROM, the high byte of the boot id."""
-    link = RawLink(harness.pty)
+    link = RawLink(harness)
     try:
         seen = []
         for cmd in (None, "reset", "power", "reset"):
             if cmd:
                 harness.command(cmd)
-                time.sleep(0.2)
+                harness.wait_sim(200)
                 link.decoder.reset()
                 link.inbox.clear()
             h = link.request(P.Hello(P.PROTOCOL_VERSION), timeout=2.0)
@@ -707,7 +757,7 @@ def test_eeprom_save_cut_by_a_reset_keeps_the_previous_record(harness: Harness):
     before in force. The save goes on in the background: the servo periods and the clock
     carry on during it (STATUS shows the save and no late period; the clock matches the
     simulated time)."""
-    link = RawLink(harness.pty)
+    link = RawLink(harness)
     try:
         assert isinstance(link.request(P.Hello(P.PROTOCOL_VERSION), timeout=2.0), P.HelloReply)
         assert link.request(P.SetFailsafe(300, 3000, 0)) == P.Ack(P.SetFailsafe.TYPE)
@@ -716,12 +766,9 @@ def test_eeprom_save_cut_by_a_reset_keeps_the_previous_record(harness: Harness):
         link.send(P.SetTargets((1000, 0, 0)))              # moves during the save
         saving = _status(link)
         assert saving.saving, "the save should still be under way (~40 x 3.4 ms)"
-        deadline = time.monotonic() + 2.0
-        while time.monotonic() < deadline and not any(fr.seq == seq for fr, _ in link.inbox):
-            link._pump(0.05)
-        (fr,) = [fr for fr, _ in link.inbox if fr.seq == seq]
-        assert P.decode_message(fr) == P.Ack(P.SaveCalibration.TYPE)
+        assert link.reply(seq, timeout=2.0) == P.Ack(P.SaveCalibration.TYPE)
         link.inbox.clear()
+        harness.sim_ms()               # the harness's lines up to the ACK are read
         writes = [ln for ln in harness.lines if ln.startswith("eeprom ")]
         t_first, t_last = float(writes[1].split()[3]), float(writes[-1].split()[3])
         moved = [e for e in harness.pulses(0) if e.width_cycles and t_first < e.t_ms < t_last]
@@ -731,14 +778,16 @@ def test_eeprom_save_cut_by_a_reset_keeps_the_previous_record(harness: Harness):
         st = _status(link)
         assert not st.saving and st.calibration_from_eeprom and st.late_periods == 0
         # the firmware clock is the simulated time since Timer1 started: nothing was lost
+        harness.sim_ms()               # the rx0 line of that GET_STATUS is read
         rx = [float(ln.split()[1]) for ln in harness.lines if ln.startswith("rx0 ")]
         assert abs(st.uptime_s * 1000 - (rx[-1] - harness.timer1_ms())) < 1.0, (st, rx[-1])
         # Save again with other settings, cut after 5 of its byte writes.
         assert link.request(P.SetFailsafe(400, 3000, 0)) == P.Ack(P.SetFailsafe.TYPE)
         harness.command("reset_after_eeprom 5")
-        time.sleep(0.05)
+        harness.sim_ms()               # the command is read before the save starts
         link.send(P.SaveCalibration())
-        time.sleep(0.4)
+        harness.wait_for(harness.resets, 1000, "no reset during the save")
+        harness.wait_sim(200)          # the new boot is up
         link.decoder.reset()
         link.inbox.clear()
         hello = link.request(P.Hello(P.PROTOCOL_VERSION), timeout=2.0)
@@ -748,7 +797,7 @@ def test_eeprom_save_cut_by_a_reset_keeps_the_previous_record(harness: Harness):
         assert link.request(P.SetFailsafe(500, 3000, 0)) == P.Ack(P.SetFailsafe.TYPE)
         assert link.request(P.SaveCalibration(), timeout=2.0) == P.Ack(P.SaveCalibration.TYPE)
         harness.command("reset")
-        time.sleep(0.2)
+        harness.wait_sim(200)
         link.decoder.reset()
         link.inbox.clear()
         assert link.request(P.Hello(P.PROTOCOL_VERSION), timeout=2.0).hold_ms == 500

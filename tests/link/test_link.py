@@ -7,6 +7,7 @@ import os
 import random
 import socket
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -224,6 +225,39 @@ async def test_handshake_wrong_device_says_what_it_heard():
         th.join()
         os.close(master)
         os.close(slave)
+
+
+class SlowHelloFirmware(SimulatedFirmware):
+    """Answers HELLO delay_s late (a board whose USB endpoint blocks, PROTOCOL.md §1), later
+    than the host's HELLO retry; served from a thread, so the reply leaves at that time."""
+
+    delay_s = 0.3
+
+    def receive(self, data):
+        out = super().receive(data)
+        if any(isinstance(f, P.WireFrame) and f.type == P.HelloReply.TYPE
+               for f in P.FrameDecoder().feed(out)):
+            time.sleep(self.delay_s)
+        return out
+
+
+async def test_a_hello_reply_slower_than_the_retry_still_connects():
+    """Each HELLO stays answerable for the whole handshake: with every reply 0.3 s late (the
+    retry goes out after 0.25 s) the reply to the first HELLO completes the handshake."""
+    assert L.HELLO_RETRY_S < SlowHelloFirmware.delay_s
+    target = PtySimTarget(SlowHelloFirmware()).start()
+    try:
+        link = SerialLink(serial_cfg(target.path, handshake_timeout_s=2.0), SERVOS)
+        t0 = time.monotonic()
+        hello = await link.connect()
+        try:
+            assert hello.protocol_version == P.PROTOCOL_VERSION
+            assert SlowHelloFirmware.delay_s <= time.monotonic() - t0 < 2.0
+            assert link.stats().reply_timeouts >= 1    # a retry went out before the reply
+        finally:
+            await link.close()
+    finally:
+        target.close()
 
 
 @pytest.mark.parametrize("fw_cls, words", [

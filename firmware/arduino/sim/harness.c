@@ -9,7 +9,8 @@
  *   stdout is "pty /dev/pts/N": open that with pyserial (uart_pty also points
  *   /tmp/simavr-uart1 at it, but that link is shared by every running harness).
  * - Runs in real time (SPEED 1.0; 0 = as fast as possible), so host timeouts and the
- *   firmware's failsafe timing mean the same as on the board.
+ *   firmware's failsafe timing mean the same as on the board. Where the machine cannot keep
+ *   up it runs slower, never faster to catch up (see the throttle in main).
  * - Measures the servo pulses on the timer output pins PB5/PB6/PB7 (OC1A/B/C = D9/D10/D11)
  *   through simavr's port pin IRQs and prints, whenever a pulse width changes,
  *       pulse CH WIDTH_CYCLES PERIOD_CYCLES T_MS
@@ -32,7 +33,8 @@
  *   (its .data/.bss from 0x100, the top of the stack, the boot key at 0x800) is overwritten.
  * - Commands on stdin, one per line: "reset" (external reset now), "power" (power cycle: RAM
  *   lost, EEPROM kept), "reset_after_eeprom K" (external reset right after the K-th EEPROM
- *   byte write from now on: a reset in the middle of a save).
+ *   byte write from now on: a reset in the middle of a save), "now" (prints "now T_MS", the
+ *   simulated time when the command is read: every line printed before it is older).
  * - -S FILE: a timed byte stream instead of (besides) the pty: lines "T_MS HEX", the bytes
  *   fed to the UART one byte time (10 bits) apart from T_MS after Timer1 started, so both
  *   firmwares of tests/test_firmware.py (this one and the Python model) get the very same
@@ -577,6 +579,10 @@ static void poll_stdin(void)
             avr_reset(avr);
         } else if (strcmp(line, "power") == 0) {
             power_cycle();
+        } else if (strcmp(line, "now") == 0) {
+            /* the simulated clock, for a test that waits on the firmware's time rather than
+             * the wall clock (simavr may run slower than real time on a loaded machine) */
+            printf("now %.4f\n", t_ms(avr->cycle));
         } else if (sscanf(line, "reset_after_eeprom %ld", &k) == 1 && k > 0) {
             reset_after_writes = k;
         } else {
@@ -689,7 +695,7 @@ int main(int argc, char **argv)
     signal(SIGINT, on_signal);
     signal(SIGTERM, on_signal);
 
-    const uint64_t start_ns = wall_ns();
+    uint64_t start_ns = wall_ns();
     avr_cycle_count_t next_check = CYCLES_PER_MS;
     int state = cpu_Running;
     while (!stop) {
@@ -716,12 +722,19 @@ int main(int argc, char **argv)
             check_pins_off();
             poll_stdin();
             if (speed > 0) {
-                /* Throttle to real time (times SPEED): sleep while the simulation is ahead. */
+                /* Throttle to real time (times SPEED): sleep while the simulation is ahead.
+                 * When it has fallen behind (a loaded machine), it does not sprint to catch
+                 * up: the lag beyond 2 ms is written off, so the simulated time never runs
+                 * faster than SPEED x real time and a host's silence of T on the wall clock
+                 * is at most T (plus 2 ms) on the firmware's clock -- never a failsafe the
+                 * host did not cause. */
                 uint64_t sim_ns = (uint64_t)((double)avr->cycle * 1e9 / F_CPU_HZ / speed);
                 uint64_t now_ns = wall_ns() - start_ns;
                 if (sim_ns > now_ns + 200000u) {
                     struct timespec ts = {0, (long)(sim_ns - now_ns)};
                     nanosleep(&ts, NULL);
+                } else if (now_ns > sim_ns + 2000000u) {
+                    start_ns += now_ns - sim_ns - 2000000u;
                 }
             }
         }
