@@ -16,6 +16,8 @@ Jacobian and by the feed-forward come from a host-side model of the actuation
 from __future__ import annotations
 
 import math
+from dataclasses import replace
+
 import numpy as np
 
 from ..config import Config
@@ -97,6 +99,10 @@ class ControlCore:
         hook = getattr(self.law_impl, "commanded", None)
         if hook is not None:
             _, q, rate, _ = self.servo.last_command   # the floats the servo model keeps
+            if self.servo._half_play is not None:
+                # the estimator models the joints without play (the core takes it up): it
+                # replays where the joint is sent, the horn's target less its lead
+                q = tuple(x - lead for x, lead in zip(q, self._play_lead))
             hook(t_act, q, rate)
 
     def background(self, t_now_s: float) -> None:
@@ -124,11 +130,26 @@ class ControlCore:
         return est.estimate(), bool(est.converged)
 
     def adopt(self, out: ControlOutput) -> ControlOutput:
-        """A mode produced this setpoint: keep it (continuity of the setpoint and of the servo
-        estimate when the hold law takes over again)."""
+        """A mode produced this setpoint (where the joints should be): keep it (continuity of
+        the setpoint and of the servo estimate when the hold law takes over again). With
+        play, what is sent is the horn's target, led through the play as the hold law's."""
         self.q_cmd = np.array(out.q_cmd_rad, float)
         self.q_rate = np.array(out.q_rate_rad_s, float)
-        self._reset_play(self.q_cmd)
+        if self.servo._half_play is None:
+            self.q_sent = self.q_cmd
+            return out
+        self.q_sent = self._through_play(self.q_cmd.tolist())
+        return replace(out, q_cmd_rad=self.q_sent.copy())
+
+    def adopt_sent(self, out: ControlOutput) -> ControlOutput:
+        """This output, a limit on what is sent (the resume limiter after a fault: it limits
+        the horn's target from where the servos hold, :attr:`q_sent`), goes out as it is; the
+        law's setpoint becomes the joint's end of it (the horn's target less the play it
+        leads by), the play's state carries on."""
+        self.q_sent = np.array(out.q_cmd_rad, float)
+        self.q_cmd = self.q_sent - np.array(self._play_lead) \
+            if self.servo._half_play is not None else self.q_sent
+        self.q_rate = np.array(out.q_rate_rad_s, float)
         return out
 
     # ---------------------------------------------------------------- per frame
@@ -233,11 +254,13 @@ class ControlCore:
     def _reset_play(self, q: np.ndarray) -> None:
         self._play_dir = [0, 0, 0]              # -1, 0 (not moved yet), +1 per joint
         self._play_ref = q.tolist()             # the setpoint's furthest point since a flip
+        self._play_lead = [0.0, 0.0, 0.0]       # q_sent - q_cmd (rad), the horn's lead
         self.q_sent = q                         # (the same array while there is no play)
 
     def _through_play(self, q_new: list) -> np.ndarray:
         half = self.servo._half_play
         out = []
+        lead = self._play_lead
         for j in range(3):
             q, h = q_new[j], half[j]
             d, ref = self._play_dir[j], self._play_ref[j]
@@ -249,7 +272,9 @@ class ControlCore:
             elif d <= 0 and q > ref + eps:
                 d, ref = 1, q
             self._play_dir[j], self._play_ref[j] = d, ref
-            out.append(min(max(q + d * h, self.lower_list[j]), self.upper_list[j]))
+            horn = min(max(q + d * h, self.lower_list[j]), self.upper_list[j])
+            lead[j] = horn - q
+            out.append(horn)
         return np.array(out)
 
 

@@ -461,7 +461,7 @@ class Controller:
         if self.state is State.FAULT and self._camera_ok and not self._camera_frozen and \
                 (link_up or self.link is None):
             self.set_state(self._resume_state, "resumed")
-            self._resume.arm(self.core.q_cmd)
+            self._resume.arm(self.core.q_sent)   # where the servos hold
             self.modes.resume()
 
     async def _keep_link(self) -> None:
@@ -561,7 +561,7 @@ class Controller:
             if period > FRAME_GAP_S and self.state is not State.FAULT:
                 # frames were missing (dropped, stale, a stalled host): the hand moved
                 # meanwhile; approach the law's setpoint as after a fault, not as a jump
-                self._resume.arm(self.core.q_cmd)
+                self._resume.arm(self.core.q_sent)   # where the servos hold
         else:
             period = 1.0 / self.cfg.camera.fps
         dt = min(max(period, 1e-4), 0.5)
@@ -575,7 +575,8 @@ class Controller:
         out = self._control_step(res, frame, dt)
         if self._resume.active:
             # (a frame period at most: after a gap, dt spans the gap, not the step being sent)
-            out = self.core.adopt(self._resume.apply(out, min(dt, 1.0 / self.cfg.camera.fps)))
+            out = self.core.adopt_sent(self._resume.apply(out,
+                                                          min(dt, 1.0 / self.cfg.camera.fps)))
         w2 = time.perf_counter()
 
         sent = False

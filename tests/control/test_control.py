@@ -16,6 +16,7 @@ import pytest
 from gimbal_vbac.config import SIM_CONFIG, load_config, replace_in
 from gimbal_vbac.control.core import ControlCore, rotation_error_deg
 from gimbal_vbac.control.laws import SampleWindow
+from gimbal_vbac.control.output import make_output
 from gimbal_vbac.control.servo_estimate import JointResponse, ServoEstimate
 from gimbal_vbac.control.ibvs import project_to_camera, target_grid
 from gimbal_vbac.control.kinematics import (forward_kinematics, homogeneous, invert_homogeneous, rotation_angle,
@@ -449,6 +450,76 @@ def test_the_core_sends_the_horn_half_the_play_ahead():
     out = plain.commit_floats((home + 0.01).tolist(), [0.0] * 3, [0.0] * 3, [False] * 3,
                               1.0, 0.0, 0.0)
     np.testing.assert_array_equal(out.q_cmd_rad, home + 0.01)
+
+
+def _core_with_play(b_rad: float) -> ControlCore:
+    core = ControlCore(load_config(SIM_CONFIG))
+    core.servo.set_joints((JointResponse(0.0, backlash_rad=b_rad),) * 3)
+    core.reset(core.wrist.home_rad, 0.0)
+    return core
+
+
+def test_a_modes_setpoint_is_led_through_the_play_too():
+    """adopt (a mode's setpoint, where the joint should be): the horn is sent half the play
+    ahead of it as the hold law's is, the core keeps the joint's setpoint, and the play's
+    direction carries on into the hold law's next setpoint."""
+    b = math.radians(0.5)
+    core = _core_with_play(b)
+    home = core.wrist.home_rad
+    for k in (1, 2, 3):                                  # a mode moving joint 0 up
+        q = home + np.array([math.radians(0.2 * k), 0.0, 0.0])
+        out = core.adopt(make_output(q, np.zeros(3), np.zeros(3, bool), 1.0, 0.0))
+        np.testing.assert_array_equal(core.q_cmd, q)
+        assert out.q_cmd_rad[0] == pytest.approx(q[0] + b / 2)
+        assert out.q_cmd_rad[1:].tolist() == q[1:].tolist()   # joints not moved: no lead
+        np.testing.assert_array_equal(out.q_cmd_rad, core.q_sent)
+    q = home + np.array([math.radians(0.65), 0.0, 0.0])  # the hold law takes over, still up
+    out = core.commit_floats(q.tolist(), [0.0] * 3, [0.0] * 3, [False] * 3, 1.0, 0.0, 0.0)
+    assert out.q_cmd_rad[0] == pytest.approx(q[0] + b / 2)
+    plain = ControlCore(load_config(SIM_CONFIG))          # without play: unchanged
+    q = plain.wrist.home_rad + 0.01
+    o = make_output(q, np.zeros(3), np.zeros(3, bool), 1.0, 0.0)
+    assert plain.adopt(o) is o and plain.q_sent is plain.q_cmd
+
+
+def test_the_resume_limit_on_the_horn_leaves_the_laws_setpoint_without_the_play():
+    """adopt_sent (the resume limiter's output: a limit on what is sent): it goes out as it
+    is, and the law's setpoint becomes it less the horn's lead -- not the horn's target, which
+    would add half the play to the law's setpoint while the limiter runs."""
+    b = math.radians(0.5)
+    core = _core_with_play(b)
+    home = core.wrist.home_rad
+    q = home + np.array([math.radians(1.0), math.radians(-1.0), 0.0])
+    core.commit_floats((home + np.array([0.0, 0.0, 0.0])).tolist(), [0.0] * 3, [0.0] * 3,
+                       [False] * 3, 1.0, 0.0, 0.0)
+    out = core.commit_floats(q.tolist(), [0.0] * 3, [0.0] * 3, [False] * 3, 1.0, 0.0, 0.0)
+    lead = np.array([b / 2, -b / 2, 0.0])
+    np.testing.assert_allclose(out.q_cmd_rad, q + lead, atol=1e-15)
+    limited = home + np.array([math.radians(0.3), math.radians(-0.2), 0.0])   # horn targets
+    o = make_output(limited, np.zeros(3), np.zeros(3, bool), 1.0, 0.0)
+    assert core.adopt_sent(o) is o
+    np.testing.assert_array_equal(core.q_sent, limited)
+    np.testing.assert_allclose(core.q_cmd, limited - lead, atol=1e-15)
+    # the next setpoint of the law, further on: the horn keeps leading the same way
+    q2 = home + np.array([math.radians(1.1), math.radians(-1.1), 0.0])
+    out = core.commit_floats(q2.tolist(), [0.0] * 3, [0.0] * 3, [False] * 3, 1.0, 0.0, 0.0)
+    np.testing.assert_allclose(out.q_cmd_rad, q2 + lead, atol=1e-15)
+
+
+def test_the_timing_estimate_replays_the_joints_setpoint_not_the_horns():
+    """The estimator models the servo without play (the core takes the play up): what the
+    law's commanded hook gets is the joint's setpoint, while the servo model gets the horn's
+    target."""
+    b = math.radians(0.5)
+    core = _core_with_play(b)
+    seen = []
+    core.law_impl.commanded = lambda t, q, rate: seen.append(q)
+    q = core.wrist.home_rad + np.array([math.radians(0.4), 0.0, math.radians(-0.4)])
+    core.commit_floats(q.tolist(), [0.0] * 3, [0.0] * 3, [False] * 3, 1.0, 0.0, 0.0)
+    core.commanded(0.05)
+    np.testing.assert_allclose(core.servo.last_command[1], q + [b / 2, 0.0, -b / 2],
+                               atol=1e-15)
+    np.testing.assert_allclose(seen[-1], q, atol=1e-15)
 
 
 def test_write_holdoff_keeps_arrivals_off_the_firmwares_compute_instant():
