@@ -294,6 +294,11 @@ class FeedForwardConfig:
     estimate_timing: bool = opt(True, "Estimate the camera latency and the servo lag online "
                                       "from the tracking residual, starting from the values "
                                       "above (docs/control.md).")
+    hand_predictor: bool = opt(True, "At the full prediction level, predict the hand's "
+                                     "motion with linear predictors learned online where "
+                                     "they have been more accurate than the quadratic "
+                                     "extrapolation (docs/control.md, 'Predicting the "
+                                     "hand').")
     guard: bool = opt(True, "Choose the prediction level by the image error it measurably "
                             "leaves: start at the rate level, try the full one while the "
                             "timing estimate confirms the model, step down (for good) when "

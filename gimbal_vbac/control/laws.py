@@ -29,6 +29,7 @@ from .disturbance import DisturbanceFit, SampleWindow, predict_setpoint
 from .ibvs import feature_jacobian, integrate_setpoint, interaction_for
 from .kinematics import ee_jacobian
 from .guard import TimingModel, TrialGuard
+from .hand_predictor import HandPredictor
 from .loop_estimate import LoopEstimator
 from .output import ControlOutput
 
@@ -123,6 +124,9 @@ class FeedforwardLaw:
         self._evaluation = None          # the estimator's evaluation in progress (a generator)
         # q*, its rate and acceleration (control/disturbance.py; the modes use the same fit)
         self.disturbance = DisturbanceFit(self.filter_hz)
+        # the hand's motion learned (control/hand_predictor.py), at the camera's frame period
+        self._frame_period_s = 1.0 / cfg.camera.fps
+        self.hand = HandPredictor(self._frame_period_s) if ff.hand_predictor else None
         self.reset(np.radians(cfg.kinematics.home_deg))
 
     def set_params(self, ff) -> None:
@@ -137,6 +141,8 @@ class FeedforwardLaw:
         self.actuation_delay_s = ff.actuation_delay_s
         self.correction_gain = ff.correction_gain
         self.estimate_timing = ff.estimate_timing
+        if ff.hand_predictor != (self.hand is not None):
+            self.hand = HandPredictor(self._frame_period_s) if ff.hand_predictor else None
         was_enabled, self.guard_enabled = self.guard_enabled, ff.guard
         model = TimingModel.of(ff)
         if model == self._ff_model:
@@ -185,6 +191,8 @@ class FeedforwardLaw:
 
     def reset(self, q_cmd_rad: np.ndarray) -> None:
         self.disturbance.reset(q_cmd_rad)     # q*, its rate q_dot* (rad/s) and acceleration
+        if self.hand is not None:
+            self.hand.reset()
         self._t_last: float | None = None
         self.estimator.reset()
         self._evaluation = None
@@ -220,6 +228,8 @@ class FeedforwardLaw:
             # frames were missing (dropped, stale, a stalled host): q* jumped meanwhile with
             # the hand; fit afresh, and do not judge the arm by the catching up
             self.disturbance.clear()
+            if self.hand is not None:
+                self.hand.restart()
             self._t_last = None
         if self.guard_enabled:
             self._supervise(core, t_exp, d0 * d0 + d1 * d1 + d2 * d2, dt_s, gap)
@@ -259,7 +269,10 @@ class FeedforwardLaw:
     def background(self, core, t_now_s: float) -> None:
         """Off the latency path (after the setpoint is written): re-estimate the loop's timing
         every ESTIMATE_PERIOD_S, one scoring pass of the evaluation per call (a whole one
-        blocked the event loop ~12 ms here); the estimate is a proposal the guard may try."""
+        blocked the event loop ~12 ms here); the estimate is a proposal the guard may try.
+        And the hand's predictor learns from the newest sample."""
+        if self.hand is not None:
+            self.hand.learn()
         if not self.estimate_timing:
             return
         if self._evaluation is None:
@@ -329,6 +342,21 @@ class FeedforwardLaw:
         noise, not the disturbance."""
         beta = 1.0 - math.exp(-self.correction_gain * dt_s)
         value, rate, accel = self.disturbance.floats()
+        hand = self.hand
+        if hand is not None and accel_factor > 0.0 and hand.ready:
+            # At the full level, where the learned predictor of the hand has been the better
+            # one: the (rate, accel) for which the quadratic tail of predict_setpoint gives
+            # its q* and rate at the horizon h: value + rate h + accel h^2 / 2 = q*_h and
+            # rate + accel h = rate_h.
+            use = hand.better(horizon)
+            if any(use):
+                q_h, rate_h = hand.predict(horizon)
+                rate, accel = list(rate), list(accel)
+                for j in range(3):
+                    h = horizon[j]
+                    if use[j] and h > 1e-4:
+                        acc = 2.0 * (value[j] + rate_h[j] * h - q_h[j]) / (h * h)
+                        rate[j], accel[j] = rate_h[j] - acc * h, acc
         return predict_setpoint(core.q_cmd.tolist() if q_cmd is None else q_cmd,
                                 core.q_rate.tolist(), value, rate, accel,
                                 horizon, dt_s, beta,
@@ -338,6 +366,8 @@ class FeedforwardLaw:
         """Estimate q*, its rate and acceleration at ``t_exp`` from the recent q* samples
         (:class:`~gimbal_vbac.control.disturbance.DisturbanceFit`)."""
         self.disturbance.update(q_star, t_exp)
+        if self.hand is not None:
+            self.hand.observe(q_star, t_exp, self.disturbance.floats())
 
 class PidLaw:
     """Pan/tilt PID on the feature centroid (no roll), like hobby trackers."""

@@ -224,3 +224,21 @@ def test_sim_socket_flag_is_checked_first(args, fragment):
     r = _cli("sim", *args)
     assert r.returncode == 2 and fragment in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def test_the_learned_hand_predictor_lowers_the_handheld_error():
+    """control.feedforward.hand_predictor (control/hand_predictor.py) against the quadratic
+    extrapolation alone, the same 20 s in the hand (seed 1, the nominal plant): the error
+    after the first 5 s (the law at the full level, the predictor learned) is lower by a
+    quarter at least (measured: 0.291 -> 0.171 deg RMS)."""
+    from gimbal_vbac.config import replace_in
+    rms = {}
+    for on in (False, True):
+        cfg = sim_config(load_config(SIM_CONFIG), duration_s=20.0, motion="handheld", seed=1)
+        cfg = replace_in(cfg, "control.feedforward.hand_predictor", on)
+        r = asyncio.run(simulate(cfg))
+        late = r.error_deg[r.t_s > 5.0]
+        rms[on] = float(np.sqrt(np.mean(late ** 2)))
+        assert r.report["law_level"] == "full" and r.report["faults"] == 0
+    print(f"handheld 5-20 s: quadratic {rms[False]:.3f} deg RMS, learned {rms[True]:.3f}")
+    assert rms[True] < 0.75 * rms[False]
