@@ -119,11 +119,8 @@ def main(argv=None) -> int:
     ap.add_argument("--isr-vector", type=int, default=32,
                     help="vector of the period update (32 TIMER3_COMPA; 20 TIMER1_OVF in 0.2.x)")
     args = ap.parse_args(argv)
-    for what, path in (("--elf", args.elf), ("--harness", args.harness)):
-        if not Path(path).is_file():
-            print(f"fw_timing.py: {what} {path} does not exist (make -C firmware/arduino sim)",
-                  file=sys.stderr)
-            return 2
+    # the flags first, then the files they name (a bad flag is reported as such on a
+    # machine without the firmware build too)
     if args.frames < 2:
         print(f"fw_timing.py: --frames: expected at least 2, got {args.frames}", file=sys.stderr)
         return 2
@@ -133,6 +130,11 @@ def main(argv=None) -> int:
     if bad:
         print(f"fw_timing.py: --period-ms: expected {lo}..{hi}, got {bad[0]}", file=sys.stderr)
         return 2
+    for what, path in (("--elf", args.elf), ("--harness", args.harness)):
+        if not Path(path).is_file():
+            print(f"fw_timing.py: {what} {path} does not exist (make -C firmware/arduino sim)",
+                  file=sys.stderr)
+            return 2
     result = {"elf": args.elf, "frames": args.frames, "seed": args.seed, "latency": {}}
     print(f"{'period':>8} {'delimiter -> rising edge (min/median/max ms)':>46} "
           f"{'-> falling edge':>22}")

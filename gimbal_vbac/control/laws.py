@@ -127,6 +127,9 @@ class FeedforwardLaw:
         # the hand's motion learned (control/hand_predictor.py), at the camera's frame period
         self._frame_period_s = 1.0 / cfg.camera.fps
         self.hand = HandPredictor(self._frame_period_s) if ff.hand_predictor else None
+        # frames at the full level with the predictor ready, and per joint those it was used
+        # in (the sim report's hand_predictor_used)
+        self.hand_frames, self.hand_used = 0, [0, 0, 0]
         self.reset(np.radians(cfg.kinematics.home_deg))
 
     def set_params(self, ff) -> None:
@@ -349,6 +352,9 @@ class FeedforwardLaw:
             # its q* and rate at the horizon h: value + rate h + accel h^2 / 2 = q*_h and
             # rate + accel h = rate_h.
             use = hand.better(horizon)
+            self.hand_frames += 1
+            for j in range(3):
+                self.hand_used[j] += use[j]
             if any(use):
                 q_h, rate_h = hand.predict(horizon)
                 rate, accel = list(rate), list(accel)

@@ -176,4 +176,9 @@ def guard_report(law) -> dict[str, Any]:
         "estimated_servo_lag_ms": None if est is None else round(est.lag_s * 1e3, 2),
         "estimated_servo_natural_hz": None if est is None or est.natural_hz is None
         else round(est.natural_hz, 2),
+        # the learned predictor of the hand (control/hand_predictor.py): the share of the
+        # full level's frames (with it ready) in which each joint used it; None: off
+        "hand_predictor_used": None if getattr(law, "hand", None) is None
+        else [round(n / law.hand_frames, 3) if law.hand_frames else 0.0
+              for n in law.hand_used],
     }
