@@ -27,6 +27,11 @@ class Clock(Protocol):
         setpoint back a millisecond, ServoEstimate.write_holdoff_s)."""
         ...
 
+    async def yield_to_loop(self) -> None:
+        """Between two parts of the caller's own work, let every callback already due run
+        (timers included) before the second part."""
+        ...
+
 
 class MonotonicClock:
     """time.monotonic(), the time base of V4L2 capture stamps."""
@@ -39,6 +44,13 @@ class MonotonicClock:
 
     async def pause(self, seconds: float) -> None:
         await asyncio.sleep(seconds)
+
+    async def yield_to_loop(self) -> None:
+        # Twice: asyncio runs, per loop iteration, the callbacks ready when it began, with the
+        # timers due by then appended after them. One sleep(0) puts our continuation ahead
+        # of a timer that fell due meanwhile; the second lets that timer run first.
+        await asyncio.sleep(0)
+        await asyncio.sleep(0)
 
 
 class VirtualClock:
@@ -81,6 +93,10 @@ class VirtualClock:
         if seconds > 0:
             self.set(self._t + seconds)
         await asyncio.sleep(0)
+
+    async def yield_to_loop(self) -> None:
+        """Nothing to let through on virtual time (nothing falls due while the caller works):
+        a simulation's order of events stays the same."""
 
     async def sleep(self, seconds: float) -> None:
         if seconds <= 0:

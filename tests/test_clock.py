@@ -57,3 +57,24 @@ def test_virtual_pause_moves_time_on_and_fires_the_timers_due():
         await clock.pause(0.0)
         assert clock.now() == pytest.approx(1.0015)
     asyncio.run(main())
+
+
+async def test_yield_to_loop_lets_a_timer_that_fell_due_run_first():
+    """MonotonicClock.yield_to_loop between two parts of a callback's work: a timer that fell
+    due during the first part runs before the second (one asyncio.sleep(0) is not enough:
+    asyncio runs the continuation ahead of timers that fell due in the same iteration)."""
+    import time as _time
+
+    async def work(pause) -> list:
+        order = []
+        asyncio.get_running_loop().call_later(0.001, order.append, "timer")
+        await asyncio.sleep(0)
+        _time.sleep(0.005)                 # part one, busy past the timer's due time
+        order.append("one")
+        await pause()
+        order.append("two")
+        await asyncio.sleep(0.01)
+        return order
+
+    assert await work(MonotonicClock().yield_to_loop) == ["one", "timer", "two"]
+    assert await work(lambda: asyncio.sleep(0)) == ["one", "two", "timer"]
