@@ -67,8 +67,10 @@ async def test_yield_to_loop_lets_a_timer_that_fell_due_run_first():
 
     async def work(pause) -> list:
         order = []
-        asyncio.get_running_loop().call_later(0.001, order.append, "timer")
         await asyncio.sleep(0)
+        # (set here, in the callback that then works past its due time: it cannot fall due
+        # before this callback began, however late the process runs)
+        asyncio.get_running_loop().call_later(0.001, order.append, "timer")
         _time.sleep(0.005)                 # part one, busy past the timer's due time
         order.append("one")
         await pause()

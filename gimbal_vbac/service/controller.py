@@ -601,11 +601,11 @@ class Controller:
         stage_ms = {"grab": max(0.0, (t_start - frame.t_capture_s) * 1e3),
                     "track": (w1 - w0) * 1e3, "undistort": res.times.model_ms,
                     "control": (w2 - w1) * 1e3, "link": (w3 - w2) * 1e3}
-        # The setpoint is out: what follows (the recorder, the estimators) waits for whatever
-        # fell due meanwhile (the link's timers, socket clients): the loop is never held for
-        # the whole frame step at once (docs/performance.md, section 7).
-        await self.clock.yield_to_loop()
         self._record(frame, res, out, latency_ms if sent else math.nan, stage_ms)
+        # The setpoint is out and recorded: the estimators wait for whatever fell due
+        # meanwhile (the link's timers, socket clients), so the loop is never held for the
+        # whole frame step at once (docs/performance.md, section 7).
+        await self.clock.yield_to_loop()
         self.core.background(self.clock.now())      # estimators, off the capture -> write path
         self._watch_drift()
 
