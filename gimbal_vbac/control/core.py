@@ -84,7 +84,12 @@ class ControlCore:
         into the law's terms) when it has one and is given one."""
         self.q_cmd = np.array(q_cmd_rad, dtype=float)
         self.q_rate = np.array(q_rate_rad_s, dtype=float)
-        self._reset_play(self.q_cmd)
+        if self.servo._half_play is None:
+            self.q_sent = self.q_cmd
+        else:
+            # the servos are moving: the horn keeps its lead through the play (a reset of it
+            # here stepped the horn back half the play just as the hold law took over)
+            self.q_sent = self._through_play(self.q_cmd.tolist())
         self.law_impl.reset(self.q_cmd)
         fit = getattr(self.law_impl, "disturbance", None)
         if fit is not None and disturbance is not None and disturbance.t_s is not None:
@@ -149,6 +154,14 @@ class ControlCore:
         self.q_sent = np.array(out.q_cmd_rad, float)
         self.q_cmd = self.q_sent - np.array(self._play_lead) \
             if self.servo._half_play is not None else self.q_sent
+        if self.servo._half_play is not None:
+            # the play's reference follows the setpoint taken, not the law's unlimited one
+            # (or the law's next setpoint from the limited one could flip the direction)
+            for j in range(3):
+                if self._play_dir[j] > 0:
+                    self._play_ref[j] = min(self._play_ref[j], float(self.q_cmd[j]))
+                elif self._play_dir[j] < 0:
+                    self._play_ref[j] = max(self._play_ref[j], float(self.q_cmd[j]))
         self.q_rate = np.array(out.q_rate_rad_s, float)
         return out
 

@@ -19,8 +19,12 @@ predicted them, before it learned from them) is compared with the quadratic's on
 samples (:meth:`better`). On a plant or a hand where it does not help, the law keeps the
 quadratic.
 
-Samples are assumed one frame period apart: a gap (a dropped or late frame) restarts the
-regressor (the learned predictors stay: they describe the hand, not the last frames).
+Samples are assumed one frame period apart: one or two missing frames are filled in by
+linear interpolation (not scored), a longer gap restarts the regressor (the learned
+predictors stay: they describe the hand, not the last frames); where the frames come at
+another period than the one given (a camera below its configured rate, a replay) by more
+than PERIOD_TOLERANCE, it is not used (:meth:`better` says no). A joint that has not moved
+keeps its former predictor (or none); non-finite samples restart the regressor.
 Why by hand: the online direct multi-step least squares with forgetting is a few small
 numpy products; no library we use has it.
 """
@@ -47,6 +51,10 @@ class HandPredictor:
     # An error estimate over the last ~2 s of frames decides, a tenth lower to switch.
     SCORE_TAU_FRAMES = 90
     MARGIN = 0.9
+    # The measured frame period may differ from period_s by this much (the learned k-frame
+    # predictors and the scores at k period_s are then still about the same horizons).
+    PERIOD_TOLERANCE = 0.05
+    MAX_FILLED = 2                   # missing frames filled in; more restart the regressor
 
     def __init__(self, period_s: float, taps: int = 12, steps: int = 6,
                  forget: float = 0.998, ridge: float = 1e-6, dim: int = 3):
@@ -69,10 +77,14 @@ class HandPredictor:
         self._err_ar = np.zeros((d, k))        # running mean squared errors (rad^2)
         self._err_quad = np.zeros((d, k))
         self._n_scored = 0
+        self.period_measured_s = self.period_s  # running mean of the frames' period
+        self.restarts = 0                      # regressor restarts (gaps, bad samples)
         self.restart()
+        self.restarts = 0
 
     def restart(self) -> None:
         """A gap in the samples: the regressor starts again, the predictors stay."""
+        self.restarts += 1
         self._x: deque = deque(maxlen=self._need)      # q* samples (tuples, rad)
         self._fit: deque = deque(maxlen=self._need)    # the quadratic's (value, rate, accel)
         self._t_last: Optional[float] = None
@@ -87,11 +99,28 @@ class HandPredictor:
 
     def observe(self, q_star: Sequence[float], t_s: float, quad=None) -> None:
         """A q* sample at t_s (s); quad: the quadratic fit's (value, rate, accel) lists at it.
-        A sample more than 1.5 frame periods after the previous one restarts the regressor."""
-        if self._t_last is not None and not (0 < t_s - self._t_last <= 1.5 * self.period_s):
+        One or two frames missing before it are filled in; a gap of another length restarts
+        the regressor, as does a sample that is not finite (it is not kept)."""
+        x = tuple(float(v) for v in q_star)
+        if not all(math.isfinite(v) for v in x) or not math.isfinite(t_s):
             self.restart()
+            return
+        if self._t_last is not None:
+            dt = t_s - self._t_last
+            frames = round(dt / self.period_s)
+            if not (1 <= frames <= 1 + self.MAX_FILLED
+                    and abs(dt / self.period_s - frames) <= 0.25):
+                self.restart()
+            else:
+                self.period_measured_s += (dt / frames - self.period_measured_s) / 45.0
+                last = self._x[-1]
+                for m in range(1, frames):       # missing frames: on the line between
+                    u = m / frames
+                    self._x.append(tuple(a + u * (b - a) for a, b in zip(last, x)))
+                    self._fit.append(None)       # (not scored: no quadratic there)
+                    self._count += 1
         self._t_last = t_s
-        self._x.append(tuple(q_star))
+        self._x.append(x)
         self._fit.append(quad)
         self._fresh = True
         self._count += 1
@@ -135,33 +164,55 @@ class HandPredictor:
         B += np.einsum("pd,kd->dpk", phi, y)
         self._n_learned += 1
         if self._n_learned >= 3 * p:
-            # ridge relative to the regressor's own scale (rad^2 varies with the motion)
-            scale = np.einsum("dpp->d", G)[:, None, None] / p
-            self._C = np.linalg.solve(G + self.ridge * scale * np.eye(p) + 1e-300, B)
+            # ridge relative to the regressor's own scale (rad^2 varies with the motion); a
+            # joint that has not moved (no scale: G = 0) keeps its former predictor, or none
+            # (zeros: q* stays where it is)
+            scale = np.einsum("dpp->d", G) / p
+            moved = scale > 1e-24
+            C = np.zeros((self.dim, p, self.steps)) if self._C is None else self._C.copy()
+            if moved.any():
+                eye = np.eye(p)
+                C[moved] = np.linalg.solve(G[moved] + (self.ridge * scale[moved])[:, None, None]
+                                           * eye, B[moved])
+            self._C = C
 
     def _score(self, phi: np.ndarray, y: np.ndarray, quad) -> None:
+        """Both predictors' squared errors on the targets y of the regressor phi (a sample
+        filled in, without the quadratic's values, is not scored)."""
+        if quad is None:
+            return
         pred = np.einsum("pd,dpk->kd", phi, self._C)              # (steps, dim)
-        e_ar = (pred - y) ** 2
+        value, rate, accel = (np.asarray(v, float) for v in quad)
+        h = np.arange(1, self.steps + 1)[:, None] * self.period_s
+        base = np.asarray(self._x[self.taps])
+        q_pred = value + rate * h + 0.5 * accel * h * h - base       # (steps, dim)
         alpha = 1.0 / min(self._n_scored + 1, self.SCORE_TAU_FRAMES)
-        self._err_ar += alpha * (e_ar.T - self._err_ar)
-        if quad is not None:
-            value, rate, accel = (np.asarray(v, float) for v in quad)
-            h = np.arange(1, self.steps + 1)[:, None] * self.period_s
-            base = np.asarray(self._x[self.taps])
-            q_pred = value + rate * h + 0.5 * accel * h * h - base   # (steps, dim)
-            self._err_quad += alpha * (((q_pred - y) ** 2).T - self._err_quad)
-        # (without the quadratic's values its error stays 0: this predictor is never better)
+        self._err_ar += alpha * (((pred - y) ** 2).T - self._err_ar)
+        self._err_quad += alpha * (((q_pred - y) ** 2).T - self._err_quad)
         self._n_scored += 1
 
     def better(self, horizons_s: Sequence[float]) -> list:
         """Per joint: has this predictor's error at the horizon (s) been lower than the
         quadratic's (by MARGIN, over the last ~SCORE_TAU_FRAMES frames)?"""
-        if not self.ready or self._n_scored < self.SCORE_TAU_FRAMES // 2:
+        if not self.ready or self._n_scored < self.SCORE_TAU_FRAMES // 2 or \
+                abs(self.period_measured_s / self.period_s - 1.0) > self.PERIOD_TOLERANCE:
             return [False] * self.dim
         out = []
         for d in range(self.dim):
-            kk = min(max(int(round(horizons_s[d] / self.period_s)), 1), self.steps) - 1
+            k = horizons_s[d] / self.period_s
+            if k > self.steps + 0.5:            # beyond what was learned and scored
+                out.append(False)
+                continue
+            kk = min(max(int(round(k)), 1), self.steps) - 1
             out.append(bool(self._err_ar[d, kk] < self.MARGIN * self._err_quad[d, kk]))
+        return out
+
+    def quadratic_error(self, horizons_s: Sequence[float]) -> list:
+        """Per joint, the quadratic's RMS error (rad) at the horizon, as scored."""
+        out = []
+        for d in range(self.dim):
+            kk = min(max(int(round(horizons_s[d] / self.period_s)), 1), self.steps) - 1
+            out.append(math.sqrt(float(self._err_quad[d, kk])))
         return out
 
     def predict(self, horizons_s: Sequence[float]) -> tuple[list, list]:

@@ -102,6 +102,7 @@ class FeedforwardLaw:
     START_LEVEL = RATE           # with the guard on: where a new law starts (then it tries up)
     ESTIMATE_PERIOD_S = 0.25
     MAX_EVENTS = 200
+    CLAMP_SIGMAS = 3.0           # the learned prediction's leeway about the quadratic's
     GAP_S = 0.1                  # a longer gap between frames restarts the q* fit
 
     def __init__(self, cfg: Config):
@@ -195,7 +196,7 @@ class FeedforwardLaw:
     def reset(self, q_cmd_rad: np.ndarray) -> None:
         self.disturbance.reset(q_cmd_rad)     # q*, its rate q_dot* (rad/s) and acceleration
         if self.hand is not None:
-            self.hand.reset()
+            self.hand.restart()               # (what it learned is the hand's: kept)
         self._t_last: float | None = None
         self.estimator.reset()
         self._evaluation = None
@@ -357,12 +358,21 @@ class FeedforwardLaw:
                 self.hand_used[j] += use[j]
             if any(use):
                 q_h, rate_h = hand.predict(horizon)
+                # Within CLAMP_SIGMAS of the quadratic's scored error of it: a step in q*
+                # (a bump, a tracker glitch) throws the learned predictor's large weights
+                # further than the quadratic for a few frames, faster than its score notices.
+                err = hand.quadratic_error(horizon)
                 rate, accel = list(rate), list(accel)
                 for j in range(3):
                     h = horizon[j]
                     if use[j] and h > 1e-4:
-                        acc = 2.0 * (value[j] + rate_h[j] * h - q_h[j]) / (h * h)
-                        rate[j], accel[j] = rate_h[j] - acc * h, acc
+                        q_quad = value[j] + rate[j] * h + 0.5 * accel[j] * (h * h)
+                        bound = self.CLAMP_SIGMAS * err[j]
+                        q = min(max(q_h[j], q_quad - bound), q_quad + bound)
+                        r_quad = rate[j] + accel[j] * h
+                        r = min(max(rate_h[j], r_quad - bound / h), r_quad + bound / h)
+                        acc = 2.0 * (value[j] + r * h - q) / (h * h)
+                        rate[j], accel[j] = r - acc * h, acc
         return predict_setpoint(core.q_cmd.tolist() if q_cmd is None else q_cmd,
                                 core.q_rate.tolist(), value, rate, accel,
                                 horizon, dt_s, beta,

@@ -181,4 +181,7 @@ def guard_report(law) -> dict[str, Any]:
         "hand_predictor_used": None if getattr(law, "hand", None) is None
         else [round(n / law.hand_frames, 3) if law.hand_frames else 0.0
               for n in law.hand_used],
+        # ... and how often its regressor restarted (gaps in the frames, bad samples)
+        "hand_predictor_restarts": None if getattr(law, "hand", None) is None
+        else law.hand.restarts,
     }

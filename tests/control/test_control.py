@@ -482,6 +482,40 @@ def test_a_modes_setpoint_is_led_through_the_play_too():
     assert plain.adopt(o) is o and plain.q_sent is plain.q_cmd
 
 
+def test_a_handover_keeps_the_horns_lead_through_the_play():
+    """A mode hands back while the joint moves up: the horn keeps leading by half the play
+    (a reset of the play there stepped the horn back by it as the hold law took over)."""
+    b = math.radians(0.5)
+    core = _core_with_play(b)
+    home = core.wrist.home_rad
+    for k in (1, 2, 3, 4):                               # a mode moving joint 0 up
+        q = home + np.array([math.radians(0.2 * k), 0.0, 0.0])
+        out = core.adopt(make_output(q, np.zeros(3), np.zeros(3, bool), 1.0, 0.0))
+    sent = out.q_cmd_rad.copy()
+    core.handover(q, np.array([math.radians(10.0), 0.0, 0.0]), 0.1)
+    np.testing.assert_array_equal(core.q_sent, sent)     # no step back
+    np.testing.assert_array_equal(core.hold().q_cmd_rad, sent)
+    q2 = q + np.array([math.radians(0.1), 0.0, 0.0])     # the hold law, still up
+    out = core.commit_floats(q2.tolist(), [0.0] * 3, [0.0] * 3, [False] * 3, 1.0, 0.0, 0.0)
+    assert out.q_cmd_rad[0] == pytest.approx(q2[0] + b / 2)
+
+
+def test_a_setpoint_rising_from_the_limited_one_keeps_the_plays_direction():
+    """After adopt_sent pulled the law's setpoint back (the resume limiter), the law's next
+    setpoint, above the limited one but below where the unlimited one had been, is still a
+    move up: the horn keeps its lead (the play's reference follows the setpoint taken)."""
+    b = math.radians(0.5)
+    core = _core_with_play(b)
+    home = core.wrist.home_rad
+    up = home + np.array([math.radians(1.0), 0.0, 0.0])
+    core.commit_floats(up.tolist(), [0.0] * 3, [0.0] * 3, [False] * 3, 1.0, 0.0, 0.0)
+    limited = home + np.array([math.radians(0.3) + b / 2, 0.0, 0.0])   # a horn target
+    core.adopt_sent(make_output(limited, np.zeros(3), np.zeros(3, bool), 1.0, 0.0))
+    q = home + np.array([math.radians(0.4), 0.0, 0.0])
+    out = core.commit_floats(q.tolist(), [0.0] * 3, [0.0] * 3, [False] * 3, 1.0, 0.0, 0.0)
+    assert out.q_cmd_rad[0] == pytest.approx(q[0] + b / 2)
+
+
 def test_the_resume_limit_on_the_horn_leaves_the_laws_setpoint_without_the_play():
     """adopt_sent (the resume limiter's output: a limit on what is sent): it goes out as it
     is, and the law's setpoint becomes it less the horn's lead -- not the horn's target, which

@@ -103,3 +103,61 @@ def test_predict_interpolates_between_the_frames():
 def test_bad_period_is_refused():
     with pytest.raises(ValueError, match="period_s must be > 0"):
         HandPredictor(0.0)
+
+
+def test_frames_at_another_period_turn_it_off():
+    """A camera delivering 40 fps against the configured 45: the k-frame predictors are not
+    the horizons it is asked for, so it is not used (at 45 fps it is)."""
+    hand = Handheld(3)
+    for period, used in ((T, True), (1 / 40.0, False)):
+        hp = HandPredictor(T)
+        fit = DisturbanceFit(5.0)
+        for i in range(int(20 / period)):
+            t = i * period
+            x = hand.angles(t)[0]
+            fit.update(x, t)
+            hp.observe(x.tolist(), t, fit.floats())
+            hp.learn()
+        assert hp.period_measured_s == pytest.approx(period, rel=1e-3)
+        assert hp.better([0.08] * 3) == [used] * 3, period
+
+
+def test_a_missing_frame_is_filled_in_and_learning_goes_on():
+    """One frame in ten missing (dt = 2 T): the sample between is filled in on the line, the
+    regressor carries on, the predictor learns and is used; four missing restart it."""
+    hand = Handheld(3)
+    hp = HandPredictor(T)
+    fit = DisturbanceFit(5.0)
+    for i in range(int(20 * FPS)):
+        if i % 10 == 5:
+            continue
+        t = i * T
+        x = hand.angles(t)[0]
+        fit.update(x, t)
+        hp.observe(x.tolist(), t, fit.floats())
+        hp.learn()
+    assert hp.restarts == 0 and hp.better([0.08] * 3) == [True] * 3
+    t = (int(20 * FPS) + 4) * T
+    hp.observe(hand.angles(t)[0].tolist(), t, None)
+    assert hp.restarts == 1 and not hp.ready
+
+
+def test_a_joint_that_never_moves_keeps_no_predictor_and_the_others_work():
+    """Roll exactly still (its regressor all zeros): no NaN, roll stays with the quadratic,
+    yaw and pitch use the learned predictor; a non-finite sample restarts, not poisons."""
+    hand = Handheld(3)
+    hp = HandPredictor(T)
+    sig = lambda t: hand.angles(t)[0] * np.array([1.0, 1.0, 0.0])   # noqa: E731
+    _run(sig, int(20 * FPS), hp)
+    assert np.isfinite(hp._C).all() and not hp._C[2].any()
+    assert hp.better([0.08] * 3) == [True, True, False]
+    n = hp.restarts
+    hp.observe([math.nan, 0.0, 0.0], 20.0, None)
+    assert hp.restarts == n + 1 and np.isfinite(hp._G).all()
+
+
+def test_horizons_beyond_what_was_learned_are_left_to_the_quadratic():
+    hand = Handheld(3)
+    hp = HandPredictor(T)
+    _run(lambda t: hand.angles(t)[0], int(20 * FPS), hp)
+    assert hp.better([6 * T, 6.4 * T, 0.3]) == [True, True, False]
