@@ -53,6 +53,9 @@ class Downsampler:
     def to_capture(self, p: np.ndarray) -> np.ndarray:
         """Processing-image pixels (N, 2) -> capture-image pixels (N, 2) float32."""
         o = self.pixel_offset
+        if o == 0.0 and self.sx == self.sy:
+            # (pyrDown's exact half, every frame's case: the same float32 products, one call)
+            return np.multiply(p, self.sx, dtype=np.float32)
         out = np.empty(p.shape, np.float32)
         out[:, 0] = (p[:, 0] + o) * self.sx - o
         out[:, 1] = (p[:, 1] + o) * self.sy - o

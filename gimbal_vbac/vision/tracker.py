@@ -244,6 +244,9 @@ class FeatureTracker:
         _warn_if_aspect_differs(camera, self.down.capture_size)
         self.detector = CornerDetector(detector, self.down.processing_size)
         self._lk_fw, self._lk_predicted, self._lk_bw = _lk_params(tracker)
+        # crop margin of the base-level passes (processing px, see _lk_pass): half a window,
+        # its bilinear and derivative neighbours, and 8 px for LK's own steps
+        self._crop_margin = tracker.window_px // 2 + 2 + 8
         self._f_proc = math.sqrt(self.camera.fx * self.camera.fy)
         self._usac = self._usac_params(tracker.ransac_threshold_px)
         self._usac_fine = self._usac_params(tracker.refine_threshold_px)
@@ -283,6 +286,8 @@ class FeatureTracker:
         self._margin = max(r + 2.0, 2.0)
         pw, ph = self.down.processing_size
         self._bounds = (self._margin, self._margin, pw - 1 - self._margin, ph - 1 - self._margin)
+        self._bounds_lo = np.array(self._bounds[:2])
+        self._bounds_hi = np.array(self._bounds[2:])
 
     def _usac_params(self, threshold_px: float) -> Any:
         p = cv2.UsacParams()
@@ -473,8 +478,8 @@ class FeatureTracker:
         return n
 
     def _inside(self, p: np.ndarray) -> np.ndarray:
-        x0, y0, x1, y1 = self._bounds
-        return (p[:, 0] >= x0) & (p[:, 0] <= x1) & (p[:, 1] >= y0) & (p[:, 1] <= y1)
+        # (the same comparisons as per coordinate, 4 numpy calls instead of 7)
+        return ((p >= self._bounds_lo) & (p <= self._bounds_hi)).all(1)
 
     def _sample(self, img: np.ndarray, c: np.ndarray, J: np.ndarray | None) -> np.ndarray:
         """Patches (n, P*P) float32 of ``img`` at centres c (n, 2) through local maps J (n,2,2).
@@ -534,8 +539,12 @@ class FeatureTracker:
         if n < 4:
             return None, np.zeros(n, bool)
         ref_xy = f.anchor[:, 0]
-        voters = (self._frame_no - f.born) >= self.cfg.probation_frames
-        nv = int(voters.sum())
+        # (the usual frame: every feature past its probation, one call to know it)
+        if int(f.born.max()) <= self._frame_no - self.cfg.probation_frames:
+            voters, nv = None, n
+        else:
+            voters = (self._frame_no - f.born) >= self.cfg.probation_frames
+            nv = int(voters.sum())
         if nv == n or nv < max(4, self.cfg.min_features):
             H, mask = cv2.findHomography(ref_xy, cur_xy.astype(np.float64), params)
             if H is None or mask is None or not np.isfinite(H).all():
@@ -588,7 +597,7 @@ class FeatureTracker:
             self._motion = None               # no model this frame: search afresh next frame
             return None, 0, 0
         f = f.keep(inl)
-        f.pts = c[inl].reshape(-1, 1, 2).astype(np.float32)
+        f.pts = c[inl].reshape(-1, 1, 2).astype(np.float32, copy=False)   # (c[inl]: a copy)
         f.xy = xy[inl].astype(np.float64)
         self._feat = f
         self._H_ref2cur = H
@@ -640,8 +649,11 @@ class FeatureTracker:
                     # searched again too, and the jerk is no velocity to carry on
                     q[kept], good[kept] = self._lk_pass(proc, p0[kept], None, self._lk_fw)
                     self._predictable = False
-        self._motion = similarity_2x3(p0.reshape(-1, 2)[good], q[good],
-                                      self.cfg.ransac_threshold_px)
+        if good.all():                # (no copies of the usual case's arrays)
+            self._motion = similarity_2x3(p0.reshape(-1, 2), q, self.cfg.ransac_threshold_px)
+        else:
+            self._motion = similarity_2x3(p0.reshape(-1, 2)[good], q[good],
+                                          self.cfg.ransac_threshold_px)
         return q, good
 
     def _prediction_was_off(self, p_from: np.ndarray, q_found: np.ndarray,
@@ -672,9 +684,36 @@ class FeatureTracker:
             # (all predicted tracks lost after a jerk: nothing kept to search again) OpenCV
             # returns None for no points, and the backward pass would raise on it
             return np.zeros((0, 2), np.float32), np.zeros(0, bool)
-        p1, st, _ = cv2.calcOpticalFlowPyrLK(self._prev, proc, p0, init, **params)
-        pb, st_b, _ = cv2.calcOpticalFlowPyrLK(proc, self._prev, p1, p0.copy(), **self._lk_bw)
-        fb = np.abs(pb - p0).reshape(-1, 2).max(1)
+        prev = self._prev
+        if init is not None and params["maxLevel"] == 0:
+            # A base-level pass (the predicted one) on the images cropped to the tracks' box:
+            # each LK call computes the derivatives and a bordered copy of the whole image
+            # given, about half its cost at 320x240 for 100 points, and only the windows are
+            # ever read. The margin keeps each window (with its bilinear and derivative
+            # neighbours) inside the crop, so the maths is the full image's. The forward pass
+            # keeps the origin (its results are the tracks, bit for bit the full image's: a
+            # shift would change LK's float32 round-off, and the closed loop amplifies that);
+            # the backward pass, whose result only decides the check, is cropped on all
+            # sides. A track that leaves the crop is lost, and searched again on the full
+            # pyramid as a lost one is (see _flow).
+            x0, y0, w0, h0 = cv2.boundingRect(p0)
+            x1, y1, w1, h1 = cv2.boundingRect(init)
+            m = self._crop_margin
+            xb = min(max(x0 + w0, x1 + w1) + m, proc.shape[1])
+            yb = min(max(y0 + h0, y1 + h1) + m, proc.shape[0])
+            p1, st, _ = cv2.calcOpticalFlowPyrLK(prev[:yb, :xb], proc[:yb, :xb], p0, init,
+                                                 **params)
+            xa, ya = max(min(x0, x1) - m, 0), max(min(y0, y1) - m, 0)
+            off = np.array((xa, ya), np.float32)
+            pc = p0 - off
+            pb, st_b, _ = cv2.calcOpticalFlowPyrLK(proc[ya:yb, xa:xb], prev[ya:yb, xa:xb],
+                                                   p1 - off, pc.copy(), **self._lk_bw)
+            pb -= pc
+        else:
+            p1, st, _ = cv2.calcOpticalFlowPyrLK(prev, proc, p0, init, **params)
+            pb, st_b, _ = cv2.calcOpticalFlowPyrLK(proc, prev, p1, p0.copy(), **self._lk_bw)
+            pb -= p0
+        fb = np.abs(pb, out=pb).reshape(-1, 2).max(1)
         good = (st.ravel() == 1) & (st_b.ravel() == 1) & (fb < self.cfg.fb_threshold_px)
         return p1.reshape(-1, 2), good
 
@@ -708,9 +747,11 @@ class FeatureTracker:
             S = self._sample(proc, c, J)
             d = np.matmul(f.G, S[:, :, None])[:, :, 0] - f.b0   # step in birth-patch pixels
             c -= np.matmul(J, d[:, :, None])[:, :, 0]
-        # NCC of the last sampled patch (before its final, sub-pixel step); T is zero-mean
+        # NCC of the last sampled patch (before its final, sub-pixel step); T is zero-mean.
+        # (The row sums by einsum: 10 -> 7 us against S.sum(1) here; the samples are whole
+        # grey levels, remap of uint8, so the sum is exact in float32 in any order.)
         m = S.shape[1]
-        ssum = S.sum(1)
+        ssum = np.einsum("ij->i", S)
         var = np.einsum("ij,ij->i", S, S) - ssum * ssum / m
         ncc = np.einsum("ij,ij->i", S, f.T) / np.maximum(np.sqrt(np.maximum(var, 0)) * f.T_norm,
                                                           1e-6)

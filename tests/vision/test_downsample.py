@@ -28,3 +28,17 @@ def test_downsampler_methods():
     np.testing.assert_allclose(h.to_capture(p), [[20.5, 40.5]])
     with pytest.raises(ValueError, match="processing.downsample: expected 'auto' or 'area'"):
         Downsampler((640, 480), (480, 320), "gauss")
+
+
+def test_to_capture_of_an_exact_half_is_the_general_form_bit_for_bit():
+    """to_capture's one-call form for pyrDown's half (and the same size) equals the
+    per-coordinate (p + o) s - o, float32 and float64 input alike."""
+    p = np.random.default_rng(1).uniform(0, 320, (500, 2))
+    for d in (Downsampler((640, 480), (320, 240)), Downsampler((640, 480), (640, 480))):
+        for q in (p.astype(np.float32), p):
+            general = np.empty(q.shape, np.float32)
+            general[:, 0] = (q[:, 0] + d.pixel_offset) * d.sx - d.pixel_offset
+            general[:, 1] = (q[:, 1] + d.pixel_offset) * d.sy - d.pixel_offset
+            out = d.to_capture(q)
+            assert out.dtype == np.float32
+            np.testing.assert_array_equal(out, general)

@@ -412,3 +412,44 @@ def test_relock_to_moves_the_reference_through_a_homography(view):
                                r2.xy_desired_norm, atol=2e-3)
     with pytest.raises(LockError, match="invertible"):
         trk.relock_to(np.zeros((3, 3)))
+
+
+def test_cropped_lk_pass_is_the_full_image_pass_bit_for_bit(view):
+    """The predicted (base-level) pass runs on the images cropped to the tracks' box
+    (_lk_pass): its tracks equal the full images' bit for bit, and the check keeps the same
+    tracks, on frames moving by up to a few pixels (predicted from the last frame)."""
+    frames = [view.render(rot(0.3 * i, -0.2 * i, 0.4 * i)) for i in range(8)]
+    trk = tracker()
+    trk.update(Frame(frames[0], 0.0, 0))
+    trk.lock()
+    checked = 0
+    for i, frame in enumerate(frames[1:], 1):
+        proc = trk.down(frame).copy()
+        p0 = trk._feat.pts
+        if trk._motion is not None:
+            init = cv2.transform(p0, trk._motion)
+            q, good = trk._lk_pass(proc, p0, init.copy(), trk._lk_predicted)
+            p1, st, _ = cv2.calcOpticalFlowPyrLK(trk._prev, proc, p0, init.copy(),
+                                                 **trk._lk_predicted)
+            pb, st_b, _ = cv2.calcOpticalFlowPyrLK(proc, trk._prev, p1, p0.copy(), **trk._lk_bw)
+            fb = np.abs(pb - p0).reshape(-1, 2).max(1)
+            ref_good = (st.ravel() == 1) & (st_b.ravel() == 1) & (fb < trk.cfg.fb_threshold_px)
+            np.testing.assert_array_equal(q, p1.reshape(-1, 2))
+            np.testing.assert_array_equal(good, ref_good)
+            assert good.sum() >= 0.9 * len(good)
+            checked += 1
+        trk.update(Frame(frame, i / 30.0, i))
+    assert checked >= 5
+
+
+def test_inside_is_the_per_coordinate_test(view):
+    """_inside: one comparison per bound on the (n, 2) array, the same as per coordinate."""
+    trk = tracker()
+    x0, y0, x1, y1 = trk._bounds
+    p = np.random.default_rng(3).uniform(-5, 330, (2000, 2)).astype(np.float32)
+    p[:8] = [[x0, y0], [x1, y1], [x0, y1], [x1, y0],
+             [np.nextafter(np.float32(x0), -1), y0], [x1, np.nextafter(np.float32(y1), 1e9)],
+             [np.nan, 100.0], [100.0, np.inf]]
+    old = (p[:, 0] >= x0) & (p[:, 0] <= x1) & (p[:, 1] >= y0) & (p[:, 1] <= y1)
+    np.testing.assert_array_equal(trk._inside(p), old)
+    np.testing.assert_array_equal(trk._inside(p.astype(np.float64)), old)
