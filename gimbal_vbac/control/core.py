@@ -148,12 +148,15 @@ class ControlCore:
             raise ValueError(f"s and s_star must both be (N>=3, 2), got {s.shape} and {s_star.shape}")
         if not (dt_s > 0 and math.isfinite(dt_s)):
             raise ValueError(f"dt_s must be a finite time > 0 s, got {dt_s}")
-        if not (np.isfinite(s).all() and np.isfinite(s_star).all()):
+        e = (s - s_star).reshape(-1)
+        # e e finite means every e is, and so s and s*: inf - inf and anything with a nan are
+        # nan, a lone inf stays inf (one call instead of four; an overflow of e e falls back
+        # to the elementwise test).
+        if not math.isfinite(e @ e) and not (np.isfinite(s).all() and np.isfinite(s_star).all()):
             raise ValueError("s and s_star must be finite")
         # Inputs are checked once here; the per-frame maths of the laws calls the unchecked
         # kernels of ibvs/kinematics (the checked functions validate each argument, ~25 % of
         # a step).
-        e = (s - s_star).reshape(-1)
         t_exp = t_capture_s - self.camera_latency_s
         self.servo.advance_to(t_now_s)
         return self.law_impl.step(self, s, s_star, e, t_exp, t_now_s, dt_s)

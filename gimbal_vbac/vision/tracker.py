@@ -497,7 +497,9 @@ class FeatureTracker:
         M[:, :, 2] = c
         m = (self._gridh @ M.reshape(2 * n, 3).T).reshape(-1, n, 2)
         s = cv2.remap(img, m, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        return s.T.astype(np.float32)
+        # (C order: s.T.astype kept the transposed layout, and the refinement's products on
+        # it cost ~8 us more per frame)
+        return np.ascontiguousarray(s.T, dtype=np.float32)
 
     def _templates(self, proc: np.ndarray, pts: np.ndarray):
         """Birth templates for the inverse-compositional refinement."""

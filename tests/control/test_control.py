@@ -191,6 +191,32 @@ def test_step_rejects_bad_shapes():
         core.step(np.zeros((4, 2)), np.zeros((4, 2)), 0.0, 0.0, 0.0)
 
 
+@pytest.mark.parametrize("a, b", [(math.inf, math.inf), (-math.inf, -math.inf), (math.nan, 0.0),
+                                  (0.0, math.nan), (math.inf, 0.0), (0.0, -math.inf),
+                                  (math.nan, math.inf)])
+@pytest.mark.filterwarnings("ignore:invalid value:RuntimeWarning")
+def test_step_rejects_non_finite_features(a, b):
+    """Any inf or nan in s or s* is rejected, also where e = s - s* cancels it (inf - inf
+    is nan, not finite; the check goes through e e)."""
+    core = ControlCore(load_config(SIM_CONFIG))
+    s, s_star = np.full((4, 2), 0.01), np.zeros((4, 2))
+    s[2, 1], s_star[2, 1] = a, b
+    with pytest.raises(ValueError, match="s and s_star must be finite"):
+        core.step(s, s_star, 0.0, 0.0, 0.02)
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")
+def test_step_accepts_finite_features_whose_squared_error_overflows():
+    """e e overflows for |e| ~ 1e200 although every input is finite: the elementwise test
+    decides then, as before (no "must be finite" error)."""
+    core = ControlCore(load_config(SIM_CONFIG))
+    s = np.array([[1e200, 0.0], [0.1, 0.0], [0.0, 0.1], [0.1, 0.1]])
+    try:
+        core.step(s, np.zeros((4, 2)), 0.0, 0.0, 0.02)
+    except ValueError as exc:
+        assert "must be finite" not in str(exc)
+
+
 def test_servo_model_first_order_lag():
     m = ServoEstimate(np.zeros(3), 0.0, delay_s=0.01, lag_s=0.02)
     m.command(0.0, np.ones(3))
