@@ -548,13 +548,13 @@ class FeatureTracker:
             voters = (self._frame_no - f.born) >= self.cfg.probation_frames
             nv = int(voters.sum())
         if nv == n or nv < max(4, self.cfg.min_features):
-            H, mask = cv2.findHomography(ref_xy, cur_xy.astype(np.float64), params)
+            H, mask = cv2.findHomography(ref_xy, cur_xy, params)
             if H is None or mask is None or not np.isfinite(H).all():
                 return None, np.zeros(n, bool)
             if nv == n or H is None:
                 return H, mask.ravel().astype(bool)
         else:
-            H, mask = cv2.findHomography(ref_xy[voters], cur_xy[voters].astype(np.float64), params)
+            H, mask = cv2.findHomography(ref_xy[voters], cur_xy[voters], params)
             if H is None or not np.isfinite(H).all():
                 return None, np.zeros(n, bool)
         err = homography_transform(H, ref_xy) - cur_xy
@@ -582,25 +582,26 @@ class FeatureTracker:
             c = c[ok]
             t2 = time.perf_counter()
             times.refine_ms = (t2 - t1) * 1e3
-            xy = self.camera.undistort_points(c)
+            # (float64 once: the homography fit and the features' state both take it)
+            xy = self.camera.undistort_points(c).astype(np.float64)
             H, inl = self._fit(f, xy, self._usac_fine, cfg.refine_threshold_px)
             times.model_ms = (time.perf_counter() - t2) * 1e3
         else:
             inside = self._inside(q)
             f = f.keep(inside)
             c = q = q[inside]
-            xy = self.camera.undistort_points(q)
+            xy = self.camera.undistort_points(q).astype(np.float64)
             H, inl = self._fit(f, xy, self._usac, cfg.ransac_threshold_px)
             times.model_ms = (time.perf_counter() - t1) * 1e3
         if H is None:
             f.pts = c.reshape(-1, 1, 2).astype(np.float32)
-            f.xy = xy.astype(np.float64)
+            f.xy = xy
             self._feat = f
             self._motion = None               # no model this frame: search afresh next frame
             return None, 0, 0
         f = f.keep(inl)
         f.pts = c[inl].reshape(-1, 1, 2).astype(np.float32, copy=False)   # (c[inl]: a copy)
-        f.xy = xy[inl].astype(np.float64)
+        f.xy = xy[inl]
         self._feat = f
         self._H_ref2cur = H
         n_inl = f.n
