@@ -152,8 +152,10 @@ class ControlCore:
         # e e finite means every e is, and so s and s*: inf - inf and anything with a nan are
         # nan, a lone inf stays inf (one call instead of four; an overflow of e e falls back
         # to the elementwise test).
-        if not math.isfinite(e @ e) and not (np.isfinite(s).all() and np.isfinite(s_star).all()):
+        ee = float(e @ e)
+        if not math.isfinite(ee) and not (np.isfinite(s).all() and np.isfinite(s_star).all()):
             raise ValueError("s and s_star must be finite")
+        self.error_sq = ee              # e e of this step (the laws' error norm reads it)
         # Inputs are checked once here; the per-frame maths of the laws calls the unchecked
         # kernels of ibvs/kinematics (the checked functions validate each argument, ~25 % of
         # a step).

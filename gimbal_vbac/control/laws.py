@@ -52,7 +52,8 @@ class Law(Protocol):
              t_exp: float, t_now_s: float, dt_s: float) -> ControlOutput:
         """One frame: s, s_star (N, 2) normalized, e = (s - s_star) stacked (2N,), t_exp the
         exposure time (s), t_now_s when the setpoint is written, dt_s the frame period. The
-        inputs are checked by the core; the law commits its setpoint with ``core.commit``."""
+        inputs are checked by the core (``core.error_sq`` then holds e e); the law commits its
+        setpoint with ``core.commit``."""
 
 
 class ProportionalLaw:
@@ -71,7 +72,8 @@ class ProportionalLaw:
         lam = core.gain._value(float(np.abs(e).max()))
         q_dot = -lam * dq_ls
         q_new, at_limit = core.integrate(q_dot, dt_s)
-        return core.commit(q_new, q_dot, np.zeros(3), at_limit, lam, math.sqrt(float(e @ e)), 0.0)
+        return core.commit(q_new, q_dot, np.zeros(3), at_limit, lam, math.sqrt(core.error_sq),
+                           0.0)
 
 
 class FeedforwardLaw:
@@ -225,7 +227,7 @@ class FeedforwardLaw:
             self._supervise(core, t_exp, d0 * d0 + d1 * d1 + d2 * d2, dt_s, gap)
         self._update_disturbance(q_star, t_exp)
         self._t_last = t_exp
-        error_norm = math.sqrt(float(e @ e))
+        error_norm = math.sqrt(core.error_sq)           # (e e, computed by the core's check)
         if self.level == self.PROPORTIONAL:        # the guard's last resort
             q_dot = [-lam * d0, -lam * d1, -lam * d2]
             q_new, at_limit = core.integrate_floats(q_dot, dt_s)

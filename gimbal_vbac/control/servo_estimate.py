@@ -339,6 +339,7 @@ class ServoEstimate:
         cmds = self._cmds
         i = self._active_index(t)
         tau0, tau1, tau2 = self.equivalent_lags_s
+        same_lag = tau0 > 0 and tau0 == tau1 == tau2
         cap = self.cap_s
         n_cmds = len(cmds)
         x0, x1, x2 = q[0], q[1], q[2]
@@ -357,10 +358,18 @@ class ServoEstimate:
             if not ramping:
                 b0 = b1 = b2 = 0.0
             # exact response of a first-order lag to r(t) = r0 + b (t - t_seg), b the target's
-            # slope in the segment (the rate while ramping, else 0); per joint
-            x0 = _lag_step(x0, r0, b0, h, tau0)
-            x1 = _lag_step(x1, r1, b1, h, tau1)
-            x2 = _lag_step(x2, r2, b2, h, tau2)
+            # slope in the segment (the rate while ramping, else 0); per joint (_lag_step,
+            # written out for one lag shared by the three: one exp instead of three, the same
+            # operations)
+            if same_lag:
+                a = math.exp(-h / tau0)
+                x0 = r0 + b0 * (h - tau0) + (x0 - r0 + b0 * tau0) * a
+                x1 = r1 + b1 * (h - tau0) + (x1 - r1 + b1 * tau0) * a
+                x2 = r2 + b2 * (h - tau0) + (x2 - r2 + b2 * tau0) * a
+            else:
+                x0 = _lag_step(x0, r0, b0, h, tau0)
+                x1 = _lag_step(x1, r1, b1, h, tau1)
+                x2 = _lag_step(x2, r2, b2, h, tau2)
             if play is not None:
                 p0 = min(max(p0, x0 - play[0]), x0 + play[0])
                 p1 = min(max(p1, x1 - play[1]), x1 + play[1])
