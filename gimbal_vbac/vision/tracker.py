@@ -568,9 +568,10 @@ class FeatureTracker:
         q, good = self._flow(proc, p0)
         t1 = time.perf_counter()
         times.flow_ms = (t1 - t0) * 1e3
-        # (keep() returns the same object when nothing is dropped: no copies in the usual case)
-        f = f.keep(good)
-        q = q[good]
+        # (nothing dropped, the usual case: no copies)
+        if not good.all():
+            f = f.keep(good)
+            q = q[good]
         if self._patch:
             # refine every LK track against its birth patch, through the local warps of the
             # previous frame's homography turned by this frame's image rotation and scale (only
@@ -745,7 +746,7 @@ class FeatureTracker:
             J = f.J
         J = np.matmul(A.astype(np.float32), J)
         f.J = J
-        c = q.astype(np.float32)
+        c = q.astype(np.float32, copy=False)     # (q: this frame's own array, refined in place)
         for _ in range(self.cfg.refine_iterations):
             S = self._sample(proc, c, J)
             d = np.matmul(f.G, S[:, :, None])[:, :, 0] - f.b0   # step in birth-patch pixels
