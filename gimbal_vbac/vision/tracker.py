@@ -495,8 +495,11 @@ class FeatureTracker:
         else:
             M[:, :, :2] = J
         M[:, :, 2] = c
-        m = (self._gridh @ M.reshape(2 * n, 3).T).reshape(-1, n, 2)
-        s = cv2.remap(img, m, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        # (the map as one row: each sample depends on its own coordinates only, and remap
+        # runs ~8 % faster on a 1 x (P*P n) map than on a (P*P) x n one, same output)
+        m = (self._gridh @ M.reshape(2 * n, 3).T).reshape(1, -1, 2)
+        s = cv2.remap(img, m, None, cv2.INTER_LINEAR,
+                      borderMode=cv2.BORDER_REPLICATE).reshape(-1, n)
         # (C order: s.T.astype kept the transposed layout, and the refinement's products on
         # it cost ~8 us more per frame)
         return np.ascontiguousarray(s.T, dtype=np.float32)
