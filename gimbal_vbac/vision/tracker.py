@@ -286,8 +286,6 @@ class FeatureTracker:
         self._margin = max(r + 2.0, 2.0)
         pw, ph = self.down.processing_size
         self._bounds = (self._margin, self._margin, pw - 1 - self._margin, ph - 1 - self._margin)
-        self._bounds_lo = np.array(self._bounds[:2])
-        self._bounds_hi = np.array(self._bounds[2:])
 
     def _usac_params(self, threshold_px: float) -> Any:
         p = cv2.UsacParams()
@@ -478,8 +476,8 @@ class FeatureTracker:
         return n
 
     def _inside(self, p: np.ndarray) -> np.ndarray:
-        # (the same comparisons as per coordinate, 4 numpy calls instead of 7)
-        return ((p >= self._bounds_lo) & (p <= self._bounds_hi)).all(1)
+        x0, y0, x1, y1 = self._bounds
+        return (p[:, 0] >= x0) & (p[:, 0] <= x1) & (p[:, 1] >= y0) & (p[:, 1] <= y1)
 
     def _sample(self, img: np.ndarray, c: np.ndarray, J: np.ndarray | None) -> np.ndarray:
         """Patches (n, P*P) float32 of ``img`` at centres c (n, 2) through local maps J (n,2,2).

@@ -441,15 +441,3 @@ def test_cropped_lk_pass_is_the_full_image_pass_bit_for_bit(view):
         trk.update(Frame(frame, i / 30.0, i))
     assert checked >= 5
 
-
-def test_inside_is_the_per_coordinate_test(view):
-    """_inside: one comparison per bound on the (n, 2) array, the same as per coordinate."""
-    trk = tracker()
-    x0, y0, x1, y1 = trk._bounds
-    p = np.random.default_rng(3).uniform(-5, 330, (2000, 2)).astype(np.float32)
-    p[:8] = [[x0, y0], [x1, y1], [x0, y1], [x1, y0],
-             [np.nextafter(np.float32(x0), -1), y0], [x1, np.nextafter(np.float32(y1), 1e9)],
-             [np.nan, 100.0], [100.0, np.inf]]
-    old = (p[:, 0] >= x0) & (p[:, 0] <= x1) & (p[:, 1] >= y0) & (p[:, 1] <= y1)
-    np.testing.assert_array_equal(trk._inside(p), old)
-    np.testing.assert_array_equal(trk._inside(p.astype(np.float64)), old)
