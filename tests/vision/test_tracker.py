@@ -440,4 +440,3 @@ def test_cropped_lk_pass_is_the_full_image_pass_bit_for_bit(view):
             checked += 1
         trk.update(Frame(frame, i / 30.0, i))
     assert checked >= 5
-
