@@ -751,7 +751,7 @@ class FeatureTracker:
         for _ in range(self.cfg.refine_iterations):
             S = self._sample(proc, c, J)
             d = np.matmul(f.G, S[:, :, None])[:, :, 0] - f.b0   # step in birth-patch pixels
-            c -= np.matmul(J, d[:, :, None])[:, :, 0]
+            c -= np.einsum("nij,nj->ni", J, d)      # J d (the matmul's bits, 5.4 -> 3.5 us)
         # NCC of the last sampled patch (before its final, sub-pixel step); T is zero-mean.
         # (The row sums by einsum: 10 -> 7 us against S.sum(1) here; the samples are whole
         # grey levels, remap of uint8, so the sum is exact in float32 in any order.)

@@ -440,3 +440,13 @@ def test_cropped_lk_pass_is_the_full_image_pass_bit_for_bit(view):
             checked += 1
         trk.update(Frame(frame, i / 30.0, i))
     assert checked >= 5
+
+
+def test_refinement_step_by_einsum_is_the_matmul_bit_for_bit():
+    """The refinement maps its step through J by einsum (cheaper than the stacked matmul); on
+    float32 2x2 maps both form j0 d0 + j1 d1 in the same order, so the bits agree."""
+    rng = np.random.default_rng(5)
+    J = rng.normal(0.0, 1.5, (5000, 2, 2)).astype(np.float32)
+    d = rng.normal(0.0, 0.7, (5000, 2)).astype(np.float32)
+    np.testing.assert_array_equal(np.einsum("nij,nj->ni", J, d),
+                                  np.matmul(J, d[:, :, None])[:, :, 0])
