@@ -580,8 +580,9 @@ class FeatureTracker:
             A = np.eye(2) if self._motion is None else self._motion[:, :2]
             c, ncc = self._refine(proc, f, q, self._H_ref2cur, A)
             ok = (ncc >= cfg.min_ncc) & self._inside(c)
-            f = f.keep(ok)
-            c = c[ok]
+            if not ok.all():
+                f = f.keep(ok)
+                c = c[ok]
             t2 = time.perf_counter()
             times.refine_ms = (t2 - t1) * 1e3
             # (float64 once: the homography fit and the features' state both take it)
@@ -601,9 +602,14 @@ class FeatureTracker:
             self._feat = f
             self._motion = None               # no model this frame: search afresh next frame
             return None, 0, 0
-        f = f.keep(inl)
-        f.pts = c[inl].reshape(-1, 1, 2).astype(np.float32, copy=False)   # (c[inl]: a copy)
-        f.xy = xy[inl]
+        if inl.all():
+            # (the usual frame: this frame's own arrays become the state, no copies)
+            f.pts = c.reshape(-1, 1, 2).astype(np.float32, copy=False)
+            f.xy = xy
+        else:
+            f = f.keep(inl)
+            f.pts = c[inl].reshape(-1, 1, 2).astype(np.float32, copy=False)   # (c[inl]: a copy)
+            f.xy = xy[inl]
         self._feat = f
         self._H_ref2cur = H
         n_inl = f.n
