@@ -107,9 +107,10 @@ class HandPredictor:
             return
         if self._t_last is not None:
             dt = t_s - self._t_last
-            frames = round(dt / self.period_s)
-            if not (1 <= frames <= 1 + self.MAX_FILLED
-                    and abs(dt / self.period_s - frames) <= 0.25):
+            # one frame on (a camera's stamps jitter: up to 1.5 periods), or more with the
+            # frames between missing; a sample not after the last one restarts
+            frames = 1 if 0 < dt <= 1.5 * self.period_s else round(dt / self.period_s)
+            if not (dt > 0 and 1 <= frames <= 1 + self.MAX_FILLED):
                 self.restart()
             else:
                 self.period_measured_s += (dt / frames - self.period_measured_s) / 45.0

@@ -161,3 +161,22 @@ def test_horizons_beyond_what_was_learned_are_left_to_the_quadratic():
     hp = HandPredictor(T)
     _run(lambda t: hand.angles(t)[0], int(20 * FPS), hp)
     assert hp.better([6 * T, 6.4 * T, 0.3]) == [True, True, False]
+
+
+def test_jittered_frame_stamps_keep_it_learning():
+    """Frame stamps jittered by up to +-20 % of a period each (the intervals by up to 40 %,
+    as on the plant box): each is one frame on, the regressor never restarts, the predictor
+    is learned and scored, and used where it stays the better one (here yaw and roll: on
+    uneven stamps the quadratic, on the true times, can win)."""
+    hand = Handheld(3)
+    hp = HandPredictor(T)
+    fit = DisturbanceFit(5.0)
+    rng = np.random.default_rng(7)
+    for i in range(int(20 * FPS)):
+        t = (i + rng.uniform(-0.2, 0.2)) * T
+        x = hand.angles(t)[0]
+        fit.update(x, t)
+        hp.observe(x.tolist(), t, fit.floats())
+        hp.learn()
+    assert hp.restarts == 0 and hp.ready and hp._n_scored > 100
+    assert any(hp.better([0.08] * 3))
