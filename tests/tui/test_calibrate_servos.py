@@ -126,24 +126,29 @@ async def test_sweep_reaches_both_marks_and_ends_at_the_centre(config_file):
         screen = app.screen
         await until(pilot, lambda: screen.bench.connected)
         fw = firmware(screen)
+        # the pulse after every servo period, as the firmware computes it (on a loaded
+        # machine the in-process firmware runs its periods late and in bursts: sampled on
+        # the wall clock, two or three periods' steps can fall between two samples)
+        per_period = []
+        period_update = fw._period_update
+
+        def recording(start_ms):
+            period_update(start_ms)
+            per_period.append(fw.pulses_us[2])
+        fw._period_update = recording
         screen.marks[2].min_us, screen.marks[2].max_us = 1400.0, 1600.0
         await pilot.press("3")
-        seen = []
         await pilot.click("#sweep")
         t0 = time.monotonic()
         while "sweep done" not in screen.status_text and time.monotonic() - t0 < 10:
-            seen.append((time.monotonic(), fw.pulses_us[2]))
             await pilot.pause(0.01)
         assert "roll: sweep done, at the centre 1500 us" == screen.status_text
-        pulses = [p for _, p in seen]
-        assert min(pulses) == 1400.0 and max(pulses) == 1600.0
+        assert min(per_period) == 1400.0 and max(per_period) == 1600.0
         assert fw.pulses_us[2] == 1500.0
-        # slewed, not jumped: at most 300 us/s in 20 ms periods (6 us a period). Sampled on
-        # the wall clock every ~10 ms, a loaded machine may sample a period late: the bound
-        # is the rate over the time between samples, plus one period's step.
-        for (ta, a), (tb, b) in zip(seen, seen[1:]):
-            assert abs(b - a) <= 300.0 * (tb - ta) + 6.0 + 1e-9, (ta, a, tb, b)
-        assert max(abs(b - a) for a, b in zip(pulses, pulses[1:])) < 50.0   # never a jump
+        # slewed, not jumped: at most 300 us/s in 20 ms periods, 6 us a period
+        steps = [abs(b - a) for a, b in zip(per_period, per_period[1:])]
+        assert max(steps) <= 6.0 + 1e-9, max(steps)
+        assert sum(s > 0 for s in steps) >= (100 + 200 + 100) / 6.0 - 1   # it moved by slewing
 
 
 async def test_reached_from_the_operator_ui(config_file):
