@@ -84,12 +84,9 @@ class ControlCore:
         into the law's terms) when it has one and is given one."""
         self.q_cmd = np.array(q_cmd_rad, dtype=float)
         self.q_rate = np.array(q_rate_rad_s, dtype=float)
-        if self.servo._half_play is None:
-            self.q_sent = self.q_cmd
-        else:
-            # the servos are moving: the horn keeps its lead through the play (a reset of it
-            # here stepped the horn back half the play just as the hold law took over)
-            self.q_sent = self._through_play(self.q_cmd.tolist())
+        # the servos are moving: the horn keeps its lead through the play (a reset of it
+        # here stepped the horn back half the play just as the hold law took over)
+        self._lead_through_play(self.q_cmd.tolist())
         self.law_impl.reset(self.q_cmd)
         fit = getattr(self.law_impl, "disturbance", None)
         if fit is not None and disturbance is not None and disturbance.t_s is not None:
@@ -140,10 +137,9 @@ class ControlCore:
         play, what is sent is the horn's target, led through the play as the hold law's."""
         self.q_cmd = np.array(out.q_cmd_rad, float)
         self.q_rate = np.array(out.q_rate_rad_s, float)
+        self._lead_through_play(self.q_cmd.tolist())
         if self.servo._half_play is None:
-            self.q_sent = self.q_cmd
             return out
-        self.q_sent = self._through_play(self.q_cmd.tolist())
         return replace(out, q_cmd_rad=self.q_sent.copy())
 
     def adopt_sent(self, out: ControlOutput) -> ControlOutput:
@@ -152,9 +148,10 @@ class ControlCore:
         law's setpoint becomes the joint's end of it (the horn's target less the play it
         leads by), the play's state carries on."""
         self.q_sent = np.array(out.q_cmd_rad, float)
-        self.q_cmd = self.q_sent - np.array(self._play_lead) \
-            if self.servo._half_play is not None else self.q_sent
-        if self.servo._half_play is not None:
+        if self.servo._half_play is None:
+            self.q_cmd = self.q_sent
+        else:
+            self.q_cmd = self.q_sent - np.array(self._play_lead)
             # the play's reference follows the setpoint taken, not the law's unlimited one
             # (or the law's next setpoint from the limited one could flip the direction)
             for j in range(3):
@@ -233,7 +230,7 @@ class ControlCore:
         q_rate = [0.0 if lim else r for r, lim in zip(q_rate, at_limit)]
         self.q_cmd = np.array(q_new)
         self.q_rate = np.array(q_rate)
-        self.q_sent = self.q_cmd if self.servo._half_play is None else self._through_play(q_new)
+        self._lead_through_play(q_new)
         return ControlOutput(np.array(self.q_sent), np.array(q_dot), np.array(q_rate),
                              np.array(at_limit), float(gain), error_norm, horizon_s)
 
@@ -243,8 +240,7 @@ class ControlCore:
         """The law's setpoint becomes the core's (no extrapolation at a joint limit)."""
         self.q_cmd = q_new
         self.q_rate = np.where(at_limit, 0.0, q_rate)
-        self.q_sent = self.q_cmd if self.servo._half_play is None else \
-            self._through_play(q_new.tolist())
+        self._lead_through_play(q_new.tolist())
         return ControlOutput(self.q_sent.copy(), q_dot, self.q_rate.copy(), at_limit,
                              float(gain), error_norm, horizon_s)
 
@@ -274,6 +270,12 @@ class ControlCore:
         self._play_ref = q.tolist()             # the setpoint's furthest point since a flip
         self._play_lead = [0.0, 0.0, 0.0]       # q_sent - q_cmd (rad), the horn's lead
         self.q_sent = q                         # (the same array while there is no play)
+
+    def _lead_through_play(self, q_list: list) -> None:
+        """q_sent for the setpoint q_cmd (q_list: its 3 floats): q_cmd itself without play,
+        else the horn's target led through it."""
+        self.q_sent = self.q_cmd if self.servo._half_play is None else \
+            self._through_play(q_list)
 
     def _through_play(self, q_new: list) -> np.ndarray:
         half = self.servo._half_play

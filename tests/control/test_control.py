@@ -449,11 +449,8 @@ def test_the_core_sends_the_horn_half_the_play_ahead():
     it, after the setpoint has come back a quarter of the play the horn goes b/2 below; noise
     smaller than that at rest does not throw the horn across the gap. Through the servo
     model's play the joint is then where the setpoint is."""
-    cfg = load_config(SIM_CONFIG)
-    core = ControlCore(cfg)
     b = math.radians(0.5)
-    core.servo.set_joints((JointResponse(0.0, backlash_rad=b),) * 3)
-    core.reset(core.wrist.home_rad, 0.0)
+    core = _core_with_play(b)
     home = core.wrist.home_rad
     h = b / 2
     steps = [0.2, 0.4, 0.6, 0.55, 0.5, 0.45, 0.3, 0.1, 0.12, 0.09, 0.11]   # deg, joint 0
@@ -472,7 +469,7 @@ def test_the_core_sends_the_horn_half_the_play_ahead():
         joint = core.servo.advance(t + 0.02)[0]   # (acts actuation_delay_s later)
         assert joint == pytest.approx(home[0] + math.radians(joint_deg), abs=1e-12)
     # without play nothing is added
-    plain = ControlCore(cfg)
+    plain = ControlCore(load_config(SIM_CONFIG))
     out = plain.commit_floats((home + 0.01).tolist(), [0.0] * 3, [0.0] * 3, [False] * 3,
                               1.0, 0.0, 0.0)
     np.testing.assert_array_equal(out.q_cmd_rad, home + 0.01)
