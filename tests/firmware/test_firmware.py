@@ -381,17 +381,16 @@ class RawLink:
         """The reply to the frame sent with seq; timeout: seconds of firmware time."""
         t_end = self.harness.sim_ms() + timeout * 1000.0
         while True:
+            # the clock first: a reply the firmware sent before the deadline is read below
+            expired = self.harness.sim_ms() >= t_end
+            self._pump(0.0 if expired else 0.02)
             for i, (fr, _) in enumerate(self.inbox):
                 if fr.seq == seq:
                     del self.inbox[i]
                     return P.decode_message(fr)
-            self._pump(0.02)
-            if not any(fr.seq == seq for fr, _ in self.inbox) and \
-                    self.harness.sim_ms() >= t_end:
-                self._pump(0.0)
-                if not any(fr.seq == seq for fr, _ in self.inbox):
-                    raise AssertionError(f"no reply to seq {seq} within {timeout} s of "
-                                         f"firmware time")
+            if expired:
+                raise AssertionError(f"no reply to seq {seq} within {timeout} s of firmware "
+                                     f"time")
 
     def request(self, msg: P.Message, timeout: float = 1.0) -> P.Message:
         return self.reply(self.send(msg), timeout)
